@@ -1,0 +1,59 @@
+"""The ``avo-xai`` command: a click group whose subcommands are imported on first use."""
+
+from __future__ import annotations
+
+import importlib
+import sys
+
+import click
+
+from avo_xai import __version__
+from avo_xai.errors import AvoXaiError
+
+# name -> "module:attribute"; modules are imported only when their command runs, so that
+# `avo-xai --help` does not pay for importing torch.
+COMMANDS: dict[str, str] = {
+    "synth": "avo_xai.cli.synth_cmd:synth",
+    "metrics": "avo_xai.cli.metrics_cmd:metrics",
+}
+
+
+class LazyGroup(click.Group):
+    """A click group that resolves subcommands from :data:`COMMANDS` lazily."""
+
+    def list_commands(self, ctx: click.Context) -> list[str]:
+        return sorted(set(super().list_commands(ctx)) | set(COMMANDS))
+
+    def get_command(self, ctx: click.Context, name: str) -> click.Command | None:
+        if name in COMMANDS:
+            module_name, attr = COMMANDS[name].split(":")
+            return getattr(importlib.import_module(module_name), attr)
+        return super().get_command(ctx, name)
+
+
+@click.group(cls=LazyGroup, context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, prog_name="avo-xai")
+def cli() -> None:
+    """Explain learned visual odometry: saliency, loss traces, salient-category consistency."""
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point: run the CLI, turning :class:`AvoXaiError` into one line and exit code 1."""
+    try:
+        cli.main(args=argv, prog_name="avo-xai", standalone_mode=False)
+    except AvoXaiError as err:
+        click.echo(f"avo-xai: error: {err}", err=True)
+        return err.exit_code
+    except click.exceptions.Abort:
+        click.echo("avo-xai: aborted", err=True)
+        return 130
+    except click.ClickException as err:
+        err.show()
+        return err.exit_code
+    except click.exceptions.Exit as err:
+        return err.exit_code
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

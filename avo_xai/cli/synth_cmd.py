@@ -1,0 +1,74 @@
+"""``avo-xai synth``: render synthetic driving sequences in KITTI layout."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import click
+
+from avo_xai.errors import AvoXaiError
+
+
+def parse_sequences(text: str) -> list[str]:
+    """"00-10", "03,05,07" or "07" -> two-digit ids."""
+    out: list[str] = []
+    for part in text.split(","):
+        part = part.strip()
+        try:
+            if "-" in part:
+                a, b = (int(x) for x in part.split("-"))
+                out += [f"{k:02d}" for k in range(a, b + 1)]
+            elif part:
+                out.append(f"{int(part):02d}")
+        except ValueError:
+            raise AvoXaiError(f"--seqs {text!r}: give ids like 07, a list 03,05 or a range 00-10") from None
+    if not out:
+        raise AvoXaiError("--seqs is empty; give ids like 07, 03,05 or 00-10")
+    return out
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    try:
+        h, w = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise AvoXaiError(f"--size {text!r}: give HEIGHTxWIDTH, e.g. 128x416") from None
+    if h < 16 or w < 16 or h > 2000 or w > 4000:
+        raise AvoXaiError(f"--size {text}: height and width must lie in 16..2000 and 16..4000")
+    return h, w
+
+
+@click.command()
+@click.option("--out", "out", required=True, type=click.Path(file_okay=False, path_type=Path),
+              help="Root folder to write (KITTI odometry layout).")
+@click.option("--seqs", default="00-10", show_default=True, help="Sequence ids: 07, 03,05 or 00-10.")
+@click.option("--frames", type=click.IntRange(2, 100000), default=None,
+              help="Frames per sequence (default: the built-in lengths).")
+@click.option("--size", default="128x416", show_default=True, help="Image size HEIGHTxWIDTH.")
+@click.option("--seed", type=int, default=None, help="World seed (default: the built-in seed).")
+@click.option("--workers", type=click.IntRange(1, 64), default=None, help="Render processes (default 2).")
+def synth(out: Path, seqs: str, frames: int | None, size: str, seed: int | None, workers: int | None) -> None:
+    """Render synthetic driving sequences with poses, semantics and moving-object masks."""
+    from avo_xai.data.builtin import BUILTIN_FRAMES, BUILTIN_SEED
+    from avo_xai.data.synthetic import SequenceSpec, write_sequence
+
+    h, w = parse_size(size)
+    ids = parse_sequences(seqs)
+    seed = BUILTIN_SEED if seed is None else seed
+    t0 = time.perf_counter()
+    rows = []
+    for seq in ids:
+        n = frames or BUILTIN_FRAMES.get(seq, 500)
+        summary = write_sequence(SequenceSpec(seq=seq, n_frames=n, height=h, width=w, seed=seed), out,
+                                 workers=workers)
+        rows.append(summary)
+        click.echo(f"sequence {seq}: {summary.n_frames} frames, {summary.path_length_m:.0f} m, "
+                   f"{summary.stopped_frames} stopped, {summary.saturated_frames} saturated, "
+                   f"moving objects in {summary.frames_with_moving_objects} frames "
+                   f"(mean area {100 * summary.mean_moving_area:.1f}%), "
+                   f"{summary.frames_per_second:.1f} frames/s")
+    total = sum(r.n_frames for r in rows)
+    secs = time.perf_counter() - t0
+    size_mb = sum(f.stat().st_size for f in Path(out).rglob("*") if f.is_file()) / 1e6
+    click.echo(f"wrote {total} frames of {len(rows)} sequences to {out} in {secs:.0f} s "
+               f"({total / secs:.1f} frames/s, {size_mb:.0f} MB on disk)")

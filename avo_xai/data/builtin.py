@@ -1,0 +1,90 @@
+"""The built-in data set: synthetic sequences in KITTI layout, generated on first use and cached.
+
+Every command uses it when no KITTI root is given. It mirrors KITTI's split (sequences 00, 01,
+02, 08, 09 for training; 03-07 and 10 for testing) and lives in the platform's cache folder, or
+under ``$AVO_XAI_CACHE`` when that is set. Sequences are rendered on demand: a command that
+needs sequence 07 renders 07 only.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import os
+from collections.abc import Iterable, Iterator
+from pathlib import Path
+
+import platformdirs
+
+from avo_xai.data.synthetic import SequenceSpec, read_summary, write_sequence
+from avo_xai.data.synthetic.writer import GENERATOR_VERSION, SequenceSummary
+from avo_xai.errors import DataError
+
+CACHE_ENV = "AVO_XAI_CACHE"
+BUILTIN_SEED = 2026
+BUILTIN_SIZE = (128, 416)  # H, W: KITTI's aspect ratio at a third of its resolution
+TRAIN_SEQUENCES = ("00", "01", "02", "08", "09")
+TEST_SEQUENCES = ("03", "04", "05", "06", "07", "10")
+BUILTIN_FRAMES = {
+    "00": 1000, "01": 500, "02": 1000, "03": 600, "04": 300, "05": 800,
+    "06": 600, "07": 1000, "08": 1000, "09": 700, "10": 1000,
+}
+
+
+def cache_dir() -> Path:
+    """Root of everything avo-xai caches (built-in data, attributions)."""
+    env = os.environ.get(CACHE_ENV)
+    return Path(env).expanduser() if env else Path(platformdirs.user_cache_dir("avo-xai"))
+
+
+def builtin_dir() -> Path:
+    h, w = BUILTIN_SIZE
+    return cache_dir() / "builtin" / f"v{GENERATOR_VERSION}-seed{BUILTIN_SEED}-{h}x{w}"
+
+
+def builtin_spec(seq: str) -> SequenceSpec:
+    seq = f"{int(seq):02d}"
+    if seq not in BUILTIN_FRAMES:
+        known = ", ".join(sorted(BUILTIN_FRAMES))
+        raise DataError(f"the built-in data has no sequence {seq} (it has {known}); "
+                        "give --kitti-root for KITTI sequences 11-21")
+    h, w = BUILTIN_SIZE
+    return SequenceSpec(seq=seq, n_frames=BUILTIN_FRAMES[seq], height=h, width=w, seed=BUILTIN_SEED)
+
+
+@contextlib.contextmanager
+def _locked(root: Path) -> Iterator[None]:
+    """One generator at a time per cache folder (parallel test workers, two shells)."""
+    root.mkdir(parents=True, exist_ok=True)
+    with open(root / ".lock", "w") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
+
+
+def ensure_builtin(sequences: Iterable[str] | None = None, progress: bool = True) -> Path:
+    """Render whatever of the requested built-in sequences is missing; return the KITTI root."""
+    root = builtin_dir()
+    wanted = [builtin_spec(s) for s in (sequences if sequences is not None else BUILTIN_FRAMES)]
+    missing = [s for s in wanted if not _complete(root, s)]
+    if missing:
+        with _locked(root):
+            for spec in missing:
+                if not _complete(root, spec):
+                    if progress:
+                        print(f"avo-xai: rendering built-in sequence {spec.seq} "
+                              f"({spec.n_frames} frames) into {root}")
+                    write_sequence(spec, root, progress=progress)
+    return root
+
+
+def _complete(root: Path, spec: SequenceSpec) -> bool:
+    summary = read_summary(root, spec.seq)
+    return summary is not None and summary.n_frames == spec.n_frames and summary.seed == spec.seed
+
+
+def builtin_summaries() -> dict[str, SequenceSummary | None]:
+    root = builtin_dir()
+    return {seq: read_summary(root, seq) for seq in BUILTIN_FRAMES}

@@ -1,0 +1,97 @@
+"""KITTI pose files: 12 numbers a line (row-major 3x4, camera to world), or kitti-odom-eval's
+"frame index + 12 numbers" form in which frames are keyed by their index."""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from avo_xai._fs import atomic_file
+from avo_xai.errors import DataError
+
+
+@dataclass(frozen=True)
+class PoseFile:
+    """Poses read from one file: ``poses[k]`` is the 4x4 camera-to-world pose of frame
+    ``indices[k]``; ``indexed`` tells whether the file carried explicit frame indices."""
+
+    path: Path
+    poses: np.ndarray  # (N, 4, 4) float64
+    indices: np.ndarray  # (N,) int64
+    indexed: bool
+
+    def __len__(self) -> int:
+        return len(self.poses)
+
+    def as_dict(self) -> dict[int, np.ndarray]:
+        return {int(i): p for i, p in zip(self.indices, self.poses)}
+
+
+def read_pose_file(path: str | os.PathLike) -> PoseFile:
+    """Read a KITTI pose file; a malformed line raises :class:`DataError` naming its number."""
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(f"pose file {path} does not exist; give the path of a KITTI pose file "
+                        "(12 numbers a line, or a frame index followed by 12 numbers)")
+    poses: list[np.ndarray] = []
+    indices: list[int] = []
+    indexed: bool | None = None
+    with open(path, encoding="utf-8") as fh:
+        for lineno, line in enumerate(fh, start=1):
+            fields = line.split()
+            if not fields:
+                continue
+            try:
+                values = [float(v) for v in fields]
+            except ValueError:
+                raise DataError(f"{path}:{lineno}: not a number in {line.strip()[:60]!r}; "
+                                "each line must hold 12 numbers (or an index and 12)") from None
+            if len(values) not in (12, 13):
+                raise DataError(f"{path}:{lineno}: {len(values)} numbers; a KITTI pose line has 12 "
+                                "(row-major 3x4) or 13 (frame index first)")
+            this_indexed = len(values) == 13
+            if indexed is None:
+                indexed = this_indexed
+            elif indexed != this_indexed:
+                raise DataError(f"{path}:{lineno}: mixes lines with and without frame indices; "
+                                "use one form throughout the file")
+            if not np.all(np.isfinite(values)):
+                raise DataError(f"{path}:{lineno}: NaN or infinite value; fix or remove that pose")
+            if this_indexed:
+                if values[0] != int(values[0]) or values[0] < 0:
+                    raise DataError(f"{path}:{lineno}: frame index {values[0]!r} is not a "
+                                    "non-negative integer")
+                indices.append(int(values[0]))
+                values = values[1:]
+            else:
+                indices.append(len(poses))
+            pose = np.eye(4)
+            pose[:3, :4] = np.asarray(values).reshape(3, 4)
+            poses.append(pose)
+    if not poses:
+        raise DataError(f"pose file {path} is empty; it must hold one pose a line")
+    idx = np.asarray(indices, dtype=np.int64)
+    if len(np.unique(idx)) != len(idx):
+        dup = int(idx[np.argmax(np.bincount(idx))])
+        raise DataError(f"{path}: frame index {dup} appears more than once; keep one pose a frame")
+    return PoseFile(path=path, poses=np.stack(poses), indices=idx, indexed=bool(indexed))
+
+
+def write_pose_file(path: str | os.PathLike, poses: np.ndarray,
+                    indices: np.ndarray | None = None) -> Path:
+    """Write (N, 4, 4) or (N, 3, 4) poses in KITTI form (with leading indices when given)."""
+    poses = np.asarray(poses, dtype=np.float64)
+    if poses.ndim != 3 or poses.shape[1:] not in ((4, 4), (3, 4)):
+        raise ValueError(f"poses must be (N, 4, 4) or (N, 3, 4), got {poses.shape}")
+    if not np.all(np.isfinite(poses)):
+        raise DataError(f"refusing to write {path}: the trajectory holds NaN or infinite values")
+    rows = poses[:, :3, :4].reshape(len(poses), 12)
+    path = Path(path)
+    with atomic_file(path) as fh:
+        for k, row in enumerate(rows):
+            prefix = f"{int(indices[k])} " if indices is not None else ""
+            fh.write(prefix + " ".join(f"{v:.9e}" for v in row) + "\n")
+    return path
