@@ -19,6 +19,7 @@ CAMERA_HEIGHT = 1.65  # metres above the road, as KITTI's camera 0
 ACCEL = 0.014  # m / frame^2 (1.4 m/s^2 at 10 Hz)
 DECEL = 0.024
 LATERAL_ACCEL = 0.035
+MAX_SPEED = 1.55  # m / frame (56 km/h at 10 Hz)
 
 DIRECTIONS = [(1, 0), (0, 1), (-1, 0), (0, -1)]  # grid steps: +x, +z, -x, -z
 
@@ -214,7 +215,7 @@ def drive(rng: np.random.Generator, route: Route, n_frames: int, stop_probabilit
     v_lim = np.full_like(grid, 1.2)
     for (a, b) in route.edge_s:  # a target speed per street, kept into the next intersection
         v_lim[(grid >= a) & (grid <= b + 30)] = rng.uniform(0.95, 1.55)
-    v_lim *= 1.0 + _smooth_noise(rng, len(grid), 400, 0.06)
+    v_lim = np.minimum(v_lim * (1.0 + _smooth_noise(rng, len(grid), 400, 0.06)), MAX_SPEED)
     curvature_limit = np.sqrt(LATERAL_ACCEL / np.maximum(np.abs(path.curvature), 1e-6))
     v_lim = np.minimum(v_lim, curvature_limit)
     ds = np.diff(grid, append=grid[-1])

@@ -85,7 +85,7 @@ def plan_traffic(rng: np.random.Generator, route: Route, ego: EgoMotion, streets
         along_ego = ego.xz[:, 1] if axis == 0 else ego.xz[:, 0]
         duration = len(frames)
         # oncoming cars in the lanes of the other direction, meeting the ego on this edge
-        for _ in range(rng.poisson(density * duration / 45.0)):
+        for _ in range(rng.poisson(density * duration / 30.0)):
             t_meet = int(rng.choice(frames))
             kind, length = _vehicle_kind(rng)
             lane = int(rng.integers(street.lanes))
@@ -96,7 +96,7 @@ def plan_traffic(rng: np.random.Generator, route: Route, ego: EgoMotion, streets
                                       CAR_COLOURS[rng.integers(len(CAR_COLOURS))], rng.uniform(0, 100)))
         # cars overtaking (or being overtaken) in the inner lane of a two-lane direction
         if street.lanes >= 2:
-            for _ in range(rng.poisson(density * duration / 70.0)):
+            for _ in range(rng.poisson(density * duration / 50.0)):
                 t_meet = int(rng.choice(frames))
                 kind, length = _vehicle_kind(rng)
                 lateral = direction * street.lane_offset(0) if axis == 0 else -direction * street.lane_offset(0)
@@ -181,7 +181,7 @@ def _lead_cars(rng, route: Route, ego: EgoMotion, next_obj, density) -> list[Age
     path = route.path
     t = 0
     while t < n - 40:
-        t += int(rng.integers(60, 260) / max(density, 0.1))
+        t += int(rng.integers(40, 200) / max(density, 0.1))
         if t >= n - 40:
             break
         life = int(rng.integers(60, 200))
