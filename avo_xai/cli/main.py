@@ -15,6 +15,10 @@ from avo_xai.errors import AvoXaiError
 COMMANDS: dict[str, str] = {
     "synth": "avo_xai.cli.synth_cmd:synth",
     "metrics": "avo_xai.cli.metrics_cmd:metrics",
+    "train": "avo_xai.cli.train_cmd:train",
+    "evaluate": "avo_xai.cli.evaluate_cmd:evaluate",
+    "export": "avo_xai.cli.export_cmd:export",
+    "zoo": "avo_xai.cli.zoo_cmd:zoo",
 }
 
 

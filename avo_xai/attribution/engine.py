@@ -1,0 +1,189 @@
+"""Integrated gradients for recurrent VO networks, on captum.
+
+captum integrates; this module supplies the explained function (pair (t-1, t) -> target(xi_t)
+with the LSTM state before t held fixed), its inputs (both frames, attributed separately),
+baselines and targets. The state travels batch-first through captum's step expansion.
+Speed comes from freezing the weights (no weight gradients), channels_last, a memory-bounded
+internal batch, and optionally torch.compile of the encoder.
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+import torch
+from captum.attr import IntegratedGradients
+from tqdm.auto import tqdm
+
+from avo_xai.attribution.baselines import make_baseline
+from avo_xai.attribution.context import RecurrentContext, compute_context
+from avo_xai.attribution.result import AttributionResult, FrameAttribution
+from avo_xai.attribution.targets import make_target
+from avo_xai.errors import AvoXaiError, NumericalError
+from avo_xai.inference.frames import FrameStack
+from avo_xai.models.checkpoint import Checkpoint
+from avo_xai.models.vonet import VONet
+
+MEMORY_BUDGET_BYTES = 1.25 * 2**30  # activations of one internal batch
+
+
+@dataclass(frozen=True)
+class IGSettings:
+    target: str = "trans_norm"
+    baseline: str = "black"
+    steps: int = 50
+    internal_batch: int | None = None  # None: as many steps as fit the memory budget
+    tolerance: float | None = None  # raise steps (doubling) until completeness <= tolerance
+    max_steps: int = 400
+    warn_above: float = 0.05  # completeness warning threshold
+    compile: bool | None = None  # None: compile the encoder for large models only
+    seed: int = 0
+
+    def to_dict(self) -> dict:
+        return {k: getattr(self, k) for k in self.__dataclass_fields__}
+
+
+def activation_bytes_per_sample(model: VONet, size: tuple[int, int]) -> int:
+    """Rough bytes kept for backward per example: outputs of every encoder module, x2."""
+    total = 0
+
+    def hook(_m, _i, out):
+        nonlocal total
+        if isinstance(out, torch.Tensor):
+            total += out.numel() * out.element_size()
+
+    handles = [m.register_forward_hook(hook) for m in model.modules() if len(list(m.children())) == 0]
+    try:
+        with torch.no_grad():
+            model.features(torch.zeros(1, 6, *size))
+    finally:
+        for h in handles:
+            h.remove()
+    return 2 * total
+
+
+def _divisor_at_most(n: int, k: int) -> int:
+    """Largest divisor of n that is <= k (equal chunks: one compiled shape)."""
+    k = max(1, min(n, k))
+    return max(d for d in range(1, k + 1) if n % d == 0)
+
+
+class SequenceIG:
+    """Integrated gradients of one model over frames of one sequence."""
+
+    def __init__(self, model: VONet, checkpoint: Checkpoint, settings: IGSettings = IGSettings(),
+                 name: str | None = None) -> None:
+        self.model = model.eval()
+        self.ckpt = checkpoint
+        self.settings = settings
+        self.name = name or checkpoint.arch
+        for p in self.model.parameters():
+            p.requires_grad_(False)  # input gradients only: half the backward cost
+        self.model.to(memory_format=torch.channels_last)
+        self.target = make_target(settings.target, checkpoint.target_cov)
+        params = sum(p.numel() for p in model.parameters())
+        use_compile = settings.compile if settings.compile is not None else params > 10_000_000
+        self._features: Callable = self.model.features
+        if use_compile:
+            self._features = torch.compile(self.model.features, dynamic=False)
+        self.compiled = use_compile
+        per_sample = activation_bytes_per_sample(self.model, checkpoint.input_size)
+        self.auto_batch = max(1, int(MEMORY_BUDGET_BYTES // max(per_sample, 1)))
+        self._ig = IntegratedGradients(self._forward)
+
+    def _forward(self, prev, cur, h, c, T_star):
+        pair = torch.cat([prev, cur], dim=1).contiguous(memory_format=torch.channels_last)
+        f = self._features(pair)
+        out, _ = self.model._lstm(f.unsqueeze(1), (h, c))
+        return self.target(self.model.decode(out[:, 0]), T_star)
+
+    def explained_function(self, prev, cur, state, T_star=None) -> torch.Tensor:
+        """F(x) for one frame (what IG integrates), for checks and notebooks."""
+        with torch.no_grad():
+            return self._forward(prev, cur, state[0], state[1], T_star)
+
+    def attribute_frame(self, prev: torch.Tensor, cur: torch.Tensor, state, frame: int,
+                        T_star: torch.Tensor | None = None, steps: int | None = None) -> FrameAttribution:
+        """IG of one frame: inputs (1, 3, H, W) each, state (h, c) batch-first."""
+        s = self.settings
+        steps = steps or s.steps
+        t0 = time.perf_counter()
+        bp = make_baseline(s.baseline, prev, seed=s.seed * 1000003 + 2 * frame)
+        bc = make_baseline(s.baseline, cur, seed=s.seed * 1000003 + 2 * frame + 1)
+        batch = _divisor_at_most(steps, s.internal_batch or self.auto_batch)
+        while True:
+            (a_prev, a_cur), delta = self._ig.attribute(
+                (prev, cur), baselines=(bp, bc), additional_forward_args=(state[0], state[1], T_star),
+                n_steps=steps, method="gausslegendre", internal_batch_size=batch,
+                return_convergence_delta=True)
+            f_x = float(self.explained_function(prev, cur, state, T_star))
+            f_b = float(self.explained_function(bp, bc, state, T_star))
+            result = FrameAttribution(frame=frame, prev=a_prev[0].detach().numpy().astype(np.float32),
+                                      cur=a_cur[0].detach().numpy().astype(np.float32), f_input=f_x,
+                                      f_baseline=f_b, delta=float(delta[0]), steps=steps)
+            if not (np.isfinite(result.prev).all() and np.isfinite(result.cur).all()):
+                raise NumericalError(f"{self.name}: attribution of frame {frame} holds NaN; try another "
+                                     "--baseline or target")
+            if s.tolerance is None or result.completeness <= s.tolerance or steps >= s.max_steps:
+                break
+            steps = min(2 * steps, s.max_steps)
+            batch = _divisor_at_most(steps, s.internal_batch or self.auto_batch)
+        result.seconds = time.perf_counter() - t0
+        return result
+
+    def explain(self, stack: FrameStack, frames: range, context: RecurrentContext | None = None,
+                T_star: dict[int, torch.Tensor] | None = None, cache=None,
+                progress: bool = True, data_label: str = "") -> AttributionResult:
+        """Attribute each frame of ``frames`` (sequence indices; frame 0 has no pair)."""
+        s = self.settings
+        if frames.start < 1:
+            raise AvoXaiError("frame 0 has no previous frame to pair with; start the range at 1 or later")
+        if stack.frames.start != 0 or stack.frames.stop < frames.stop:
+            raise AvoXaiError("the frame stack must start at frame 0 and cover the range (recurrent context)")
+        if s.target == "loss" and T_star is None:
+            raise AvoXaiError(f"target 'loss' needs ground truth, and sequence {stack.sequence.seq} has none; "
+                              "choose another --target")
+        t0 = time.perf_counter()
+        context = context or compute_context(self.model, stack)
+        result = AttributionResult(model=self.name, arch=self.ckpt.arch, checkpoint_sha256=self.ckpt.sha256 or "",
+                                   seq=stack.sequence.seq, target=s.target, baseline=s.baseline, steps=s.steps,
+                                   input_size=tuple(self.ckpt.input_size), context_seconds=context.seconds,
+                                   data=data_label)
+        for t in tqdm(frames, desc=f"IG {self.name} seq {stack.sequence.seq}", unit="frame",
+                      disable=not progress, leave=False):
+            fa = cache.get(self, stack, t) if cache is not None else None
+            if fa is None:
+                pair = stack.pairs(t, t + 1)
+                prev = pair[:, :3].contiguous()
+                cur = pair[:, 3:].contiguous()
+                fa = self.attribute_frame(prev, cur, context.state_before(t), t,
+                                          None if T_star is None else T_star[t])
+                if cache is not None:
+                    cache.put(self, stack, fa)
+            result.frames.append(fa)
+        result.seconds = time.perf_counter() - t0
+        bad = [f.frame for f in result.frames if f.completeness > s.warn_above]
+        if bad:
+            worst = max(result.frames, key=lambda f: f.completeness)
+            warnings.warn(f"{self.name}: IG completeness above {s.warn_above:.0%} on {len(bad)} of "
+                          f"{len(result.frames)} frames (worst {worst.completeness:.1%} at frame {worst.frame}); "
+                          f"raise --steps or pass --tolerance", stacklevel=2)
+        return result
+
+
+def naive_attribution(model: VONet, prev, cur, state, target, baseline_prev, baseline_cur, steps: int):
+    """captum used the plain way (weights requiring grad, batch of one step, no layout tuning):
+    the benchmark's reference."""
+    def forward(p, c_, h, c):
+        xi, _ = model.step(torch.cat([p, c_], dim=1), (h, c))
+        return target(xi)
+
+    ig = IntegratedGradients(forward)
+    return ig.attribute((prev, cur), baselines=(baseline_prev, baseline_cur), additional_forward_args=state,
+                        n_steps=steps, internal_batch_size=1, return_convergence_delta=True)
+
+

@@ -1,0 +1,130 @@
+"""Attribution results: per frame, w.r.t. both frames of the pair, with completeness; saved as
+compressed NPZ (one file per frame) plus a JSON index, and reloaded without recomputing."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from avo_xai.errors import ResultError
+
+INDEX = "attribution.json"
+
+
+@dataclass
+class FrameAttribution:
+    """IG of one frame t: the pair (t-1, t) with the recurrent state before t held fixed."""
+
+    frame: int
+    prev: np.ndarray  # (3, H, W) attribution w.r.t. frame t-1 (network input space)
+    cur: np.ndarray  # (3, H, W) w.r.t. frame t
+    f_input: float  # F(x)
+    f_baseline: float  # F(baseline)
+    delta: float  # sum(attr) - (F(x) - F(baseline)), captum's convergence delta
+    steps: int
+    seconds: float = 0.0
+
+    @property
+    def completeness(self) -> float:
+        """|sum(attr) - (F(x) - F(b))| / |F(x) - F(b)| (0 is exact)."""
+        return abs(self.delta) / max(abs(self.f_input - self.f_baseline), 1e-30)
+
+    def saliency(self, which: str = "combined") -> np.ndarray:
+        """(H, W) magnitude map: sum over colour channels of |attribution|."""
+        if which == "prev":
+            return np.abs(self.prev).sum(0)
+        if which == "cur":
+            return np.abs(self.cur).sum(0)
+        if which == "combined":
+            return np.abs(self.prev).sum(0) + np.abs(self.cur).sum(0)
+        raise ValueError(f"which must be prev, cur or combined, not {which!r}")
+
+    def save(self, path: Path) -> None:
+        # float16 relative to the frame's largest value keeps 3 digits without underflow
+        scale = float(max(np.abs(self.prev).max(), np.abs(self.cur).max(), 1e-30))
+        np.savez_compressed(path, prev=(self.prev / scale).astype(np.float16),
+                            cur=(self.cur / scale).astype(np.float16), scale=np.float64(scale),
+                            scalars=np.array([self.frame, self.f_input, self.f_baseline, self.delta,
+                                              self.steps, self.seconds], np.float64))
+
+    @classmethod
+    def load(cls, path: Path) -> FrameAttribution:
+        with np.load(path) as z:
+            s = z["scalars"]
+            scale = float(z["scale"])
+            return cls(frame=int(s[0]), prev=z["prev"].astype(np.float32) * scale,
+                       cur=z["cur"].astype(np.float32) * scale, f_input=float(s[1]),
+                       f_baseline=float(s[2]), delta=float(s[3]), steps=int(s[4]), seconds=float(s[5]))
+
+
+@dataclass
+class AttributionResult:
+    """Integrated gradients of one model over a frame range."""
+
+    model: str
+    arch: str
+    checkpoint_sha256: str
+    seq: str
+    target: str
+    baseline: str
+    steps: int
+    input_size: tuple[int, int]
+    frames: list[FrameAttribution] = field(default_factory=list)
+    context_seconds: float = 0.0
+    seconds: float = 0.0
+    data: str = ""
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def frame(self, t: int) -> FrameAttribution:
+        for f in self.frames:
+            if f.frame == t:
+                return f
+        raise KeyError(t)
+
+    def completeness_table(self) -> pd.DataFrame:
+        return pd.DataFrame([{"model": self.model, "frame": f.frame, "F(x)": f.f_input,
+                              "F(baseline)": f.f_baseline, "sum(attr)": f.f_input - f.f_baseline + f.delta,
+                              "completeness": f.completeness, "steps": f.steps, "seconds": f.seconds}
+                             for f in self.frames])
+
+    def saliency_stack(self, which: str = "combined") -> np.ndarray:
+        return np.stack([f.saliency(which) for f in self.frames])
+
+    def meta(self) -> dict:
+        d = asdict(self)
+        d.pop("frames")
+        d["input_size"] = list(self.input_size)
+        d["frame_indices"] = [f.frame for f in self.frames]
+        return d
+
+    def save(self, folder: str | Path) -> Path:
+        folder = Path(folder)
+        folder.mkdir(parents=True, exist_ok=True)
+        for f in self.frames:
+            f.save(folder / f"{f.frame:06d}.npz")
+        (folder / INDEX).write_text(json.dumps(self.meta(), indent=1))
+        return folder
+
+    @classmethod
+    def load(cls, folder: str | Path) -> AttributionResult:
+        folder = Path(folder)
+        index = folder / INDEX
+        if not index.is_file():
+            raise ResultError(f"{folder} holds no attribution result ({INDEX} missing); run avo-xai saliency")
+        meta = json.loads(index.read_text())
+        frames = [FrameAttribution.load(folder / f"{t:06d}.npz") for t in meta.pop("frame_indices")]
+        meta["input_size"] = tuple(meta["input_size"])
+        return cls(frames=frames, **meta)
+
+    def _repr_html_(self) -> str:
+        c = np.array([f.completeness for f in self.frames]) if self.frames else np.zeros(1)
+        return (f"<b>AttributionResult</b> {self.model} ({self.arch}) sequence {self.seq}, "
+                f"{len(self.frames)} frames, target <code>{self.target}</code>, baseline "
+                f"<code>{self.baseline}</code>, {self.steps} steps; completeness median {np.median(c):.3g}, "
+                f"max {c.max():.3g}; {self.seconds:.1f} s")

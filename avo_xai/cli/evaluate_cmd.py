@@ -1,0 +1,39 @@
+"""``avo-xai evaluate``: run models over sequences; trajectories, KITTI metrics, Table 1, report."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from avo_xai.cli._common import kitti_root_option, models_option, parse_seqs, resolve_data, split_list
+
+
+@click.command()
+@click.option("--seq", "seqs", required=True, help="Sequence ids: 07, 03,05,07 or 03-07.")
+@models_option
+@kitti_root_option
+@click.option("--camera", default=None, help="Camera folder (default: image_2 if present, else image_0).")
+@click.option("--backend", type=click.Choice(["torch", "onnxruntime"]), default="onnxruntime", show_default=True)
+@click.option("--out", required=True, type=click.Path(file_okay=False, path_type=Path))
+def evaluate(seqs, models, kitti_root, camera, backend, out) -> None:
+    """Trajectories as KITTI pose files, metrics.json, a Table-1 comparison and report.html."""
+    from avo_xai.evaluation.bundle import write_evaluation
+    from avo_xai.evaluation.evaluate import evaluate_models
+    from avo_xai.models import zoo
+    from avo_xai.models.onnx_cache import cached_onnx
+
+    seq_ids = parse_seqs(seqs)
+    loaded = {}
+    for spec in split_list(models, "--models"):
+        model, ckpt = zoo.load(spec)
+        loaded[zoo.display_name(spec, ckpt)] = (model, ckpt)
+    source = resolve_data(kitti_root, seq_ids)
+    onnx = {n: cached_onnx(m, c) for n, (m, c) in loaded.items()} if backend == "onnxruntime" else None
+    result = evaluate_models(loaded, source.root, seq_ids, backend=backend, onnx_paths=onnx, camera=camera)
+    write_evaluation(result, out, source)
+    click.echo(result.table1().to_string())
+    for r in result.records:
+        if r.metrics is None or r.note:
+            click.echo(f"note: {r.model} on {r.seq}: {r.note}")
+    click.echo(f"wrote {out}/report.html")

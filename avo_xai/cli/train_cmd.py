@@ -1,0 +1,62 @@
+"""``avo-xai train``: train AVO or DeepVO with the paper's loss on the built-in data or KITTI."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from avo_xai.cli._common import kitti_root_option, parse_seqs, resolve_data
+
+
+@click.command()
+@click.option("--model", "arch", type=click.Choice(["avo", "deepvo"]), required=True)
+@click.option("--config", "config_name", default="small", show_default=True, help="Model configuration.")
+@kitti_root_option
+@click.option("--train-seqs", default="00,01,02,08,09", show_default=True)
+@click.option("--camera", default=None, help="Camera folder (default: image_2 if present, else image_0).")
+@click.option("--epochs", type=click.IntRange(1, 10000), default=30, show_default=True)
+@click.option("--batch-size", type=click.IntRange(1, 1024), default=8, show_default=True)
+@click.option("--min-len", type=click.IntRange(1, 1000), default=4, show_default=True,
+              help="Shortest random sub-sequence (frame pairs).")
+@click.option("--max-len", type=click.IntRange(1, 1000), default=12, show_default=True)
+@click.option("--lr", type=float, default=1e-4, show_default=True, help="Adam learning rate (paper: 1e-4).")
+@click.option("--patience", type=click.IntRange(1, 1000), default=6, show_default=True,
+              help="Early stopping: epochs without a better validation loss.")
+@click.option("--flip", type=click.FloatRange(0, 1), default=0.0, show_default=True,
+              help="Probability of mirroring a training window (the paper uses none).")
+@click.option("--input-size", default=None, help="HEIGHTxWIDTH fed to the network (default: the config's).")
+@click.option("--eval-seqs", default=None, help="After training, evaluate on these sequences and record the metrics.")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--resume", is_flag=True, help="Continue the run whose state sits beside --out.")
+@click.option("--out", required=True, type=click.Path(dir_okay=False, path_type=Path), help="Checkpoint to write.")
+def train(arch, config_name, kitti_root, train_seqs, camera, epochs, batch_size, min_len, max_len, lr,
+          patience, flip, input_size, eval_seqs, seed, resume, out) -> None:
+    """Train a VO model (Adam, random sub-sequences, early stopping on 5 % held-out data)."""
+    from avo_xai.cli.synth_cmd import parse_size
+    from avo_xai.errors import AvoXaiError
+    from avo_xai.models.config import get_config
+    from avo_xai.training.trainer import TrainSettings
+    from avo_xai.training.trainer import train as run_training
+
+    if min_len > max_len:
+        raise AvoXaiError(f"--min-len {min_len} exceeds --max-len {max_len}")
+    seqs = parse_seqs(train_seqs)
+    config = get_config(config_name)
+    if input_size:
+        config = config.with_input_size(parse_size(input_size))
+    source = resolve_data(kitti_root, seqs)
+    settings = TrainSettings(arch=arch, config=config, train_seqs=tuple(seqs), data_root=str(source.root),
+                             data_label=source.label, camera=camera, epochs=epochs, batch_size=batch_size,
+                             min_len=min_len, max_len=max_len, lr=lr, patience=patience, flip=flip, seed=seed)
+    result = run_training(settings, out, resume=resume)
+    click.echo(f"trained {arch}/{config.name}: {result.epochs_run} epochs in {result.seconds / 60:.1f} min, "
+               f"best validation loss {result.best_val_loss:.4f} at epoch {result.best_epoch}"
+               + (" (early stop)" if result.stopped_early else ""))
+    if eval_seqs:
+        from avo_xai.evaluation.evaluate import stamp_metrics
+
+        metrics = stamp_metrics(out, resolve_data(kitti_root, parse_seqs(eval_seqs), quiet=True), parse_seqs(eval_seqs))
+        for seq, m in metrics.items():
+            click.echo(f"  sequence {seq}: t_rel {m['t_rel_percent']}%  r_rel {m['r_rel_deg_per_100m']} deg/100m")
+    click.echo(f"wrote {out}")

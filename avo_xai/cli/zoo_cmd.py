@@ -1,0 +1,32 @@
+"""``avo-xai zoo``: the shipped models with their training data, metrics and sha256."""
+
+from __future__ import annotations
+
+import json
+
+import click
+
+
+@click.command()
+@click.option("--json", "as_json", is_flag=True, help="Print JSON instead of a table.")
+def zoo(as_json: bool) -> None:
+    """List the shipped models."""
+    from avo_xai.models import zoo as zoo_lib
+
+    rows = zoo_lib.entries()
+    if as_json:
+        click.echo(json.dumps(rows, indent=2))
+        return
+    for r in rows:
+        if not r["installed"]:
+            click.echo(f"{r['name']:8s} not installed ({r['file']})")
+            continue
+        metrics = r["metrics"] or {}
+        trel = ", ".join(f"{s}: {m['t_rel_percent']:.1f}%" for s, m in sorted(metrics.items())
+                         if m.get("t_rel_percent") is not None) or "none recorded"
+        click.echo(f"{r['name']:8s} {r['arch']}/{r['config']}  input {r['input_size']}  "
+                   f"{r['parameters'] / 1e6:.2f} M params  {r['size_mb']} MB")
+        click.echo(f"         trained on {r['training_data']} sequences {','.join(r['train_seqs'] or [])}, "
+                   f"{r['epochs']} epochs ({r['training_minutes']} min), val loss {r['val_loss']:.4f}")
+        click.echo(f"         t_rel {trel}")
+        click.echo(f"         sha256 {r['sha256']}")

@@ -1,0 +1,124 @@
+"""Evaluate VO models over sequences: trajectories, the KITTI metric per model and sequence,
+a Table-1-style comparison, and a zero-motion baseline beside the models."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from avo_xai.data.kitti import KittiOdometry
+from avo_xai.evaluation.metrics import OdometryMetrics, evaluate_odometry
+from avo_xai.inference.frames import FrameStack
+from avo_xai.inference.runner import SequencePrediction, predict_sequence
+from avo_xai.models.checkpoint import Checkpoint
+from avo_xai.models.vonet import VONet
+
+ZERO_MOTION = "zero-motion"
+
+
+@dataclass
+class EvaluationRecord:
+    model: str
+    seq: str
+    metrics: OdometryMetrics | None
+    note: str = ""
+
+    def to_dict(self) -> dict:
+        base = {"model": self.model, "seq": self.seq, "note": self.note or None}
+        if self.metrics is None:
+            return base | {"t_rel_percent": None, "r_rel_deg_per_100m": None, "r_rel_deg_per_m": None}
+        return base | self.metrics.to_dict()
+
+
+@dataclass
+class EvaluationResult:
+    """Predictions and metrics for every (model, sequence)."""
+
+    records: list[EvaluationRecord]
+    predictions: dict[tuple[str, str], SequencePrediction]
+    ground_truth: dict[str, np.ndarray | None]
+    checkpoints: dict[str, Checkpoint] = field(default_factory=dict)
+    backend: str = "torch"
+
+    def table(self, metric: str = "t_rel_percent") -> pd.DataFrame:
+        """Sequences x models of one metric."""
+        df = pd.DataFrame([r.to_dict() for r in self.records])
+        return df.pivot(index="seq", columns="model", values=metric)
+
+    def table1(self) -> pd.DataFrame:
+        """The paper's Table 1 layout: 't_rel / r_rel' per sequence and model, plus the mean."""
+        t = self.table("t_rel_percent")
+        r = self.table("r_rel_deg_per_100m")
+        cells = t.copy().astype(object)
+        for c in t.columns:
+            cells[c] = [f"{a:.2f} / {b:.3f}" if pd.notna(a) else "n/a" for a, b in zip(t[c], r[c])]
+        mean = {c: (f"{t[c].mean():.2f} / {r[c].mean():.3f}" if t[c].notna().any() else "n/a") for c in t.columns}
+        cells.loc["mean"] = mean
+        cells.index.name = "seq"
+        return cells
+
+    def metrics_of(self, model: str, seq: str) -> OdometryMetrics | None:
+        for r in self.records:
+            if r.model == model and r.seq == seq:
+                return r.metrics
+        return None
+
+
+def evaluate_models(models: dict[str, tuple[VONet, Checkpoint]], root: Path, seqs: list[str],
+                    backend: str = "torch", onnx_paths: dict[str, Path] | None = None,
+                    camera: str | None = None, zero_motion: bool = True, progress: bool = True) -> EvaluationResult:
+    """Run every model over every sequence (from the first ground-truth pose when there is one)."""
+    dataset = KittiOdometry(root)
+    records, preds, gts = [], {}, {}
+    for seq in seqs:
+        sequence = dataset.sequence(seq, camera=camera)
+        gt = sequence.poses if sequence.has_ground_truth else None
+        gts[seq] = gt
+        frames = range(sequence.n_frames)
+        stacks: dict[tuple[int, int], FrameStack] = {}
+        for name, (model, ckpt) in models.items():
+            size = tuple(ckpt.input_size)
+            if size not in stacks:
+                stacks[size] = FrameStack.load(sequence, frames, size, progress)
+            pred = predict_sequence(model, stacks[size], backend=backend,
+                                    onnx_path=(onnx_paths or {}).get(name),
+                                    start_pose=gt[0] if gt is not None else None, progress=progress)
+            preds[(name, seq)] = pred
+            records.append(_record(name, seq, gt, pred.poses, sequence.ground_truth_note))
+        if zero_motion and gt is not None:
+            still = np.repeat(gt[:1], len(gt), axis=0)
+            records.append(_record(ZERO_MOTION, seq, gt, still, ""))
+    return EvaluationResult(records=records, predictions=preds, ground_truth=gts,
+                            checkpoints={n: c for n, (_, c) in models.items()}, backend=backend)
+
+
+def _record(model: str, seq: str, gt, est, note: str) -> EvaluationRecord:
+    if gt is None:
+        return EvaluationRecord(model, seq, None, note=note)
+    m = evaluate_odometry(gt, est)
+    return EvaluationRecord(model, seq, m, note=m.note or "")
+
+
+def stamp_metrics(checkpoint: Path, source, seqs: list[str], progress: bool = False) -> dict[str, dict]:
+    """Evaluate a checkpoint on ``seqs`` and record the metrics in its provenance (the zoo shows
+    them). Returns {seq: metrics}."""
+    from avo_xai.models.checkpoint import load_checkpoint, save_checkpoint
+
+    ckpt = load_checkpoint(checkpoint)
+    model = ckpt.build_model()
+    result = evaluate_models({"model": (model, ckpt)}, source.root, seqs, progress=progress)
+    metrics = {}
+    for r in result.records:
+        if r.model == "model" and r.metrics is not None:
+            d = r.metrics.to_dict()
+            metrics[r.seq] = {k: d[k] for k in ("t_rel_percent", "r_rel_deg_per_100m", "r_rel_deg_per_m",
+                                                "ate_rmse_m", "rpe_trans_m", "rpe_rot_deg")}
+    zero = {r.seq: round(r.metrics.t_rel_percent, 2) for r in result.records
+            if r.model == ZERO_MOTION and r.metrics is not None and r.metrics.t_rel_percent is not None}
+    prov = dict(ckpt.provenance) | {"metrics": metrics, "metrics_data": source.label,
+                                    "zero_motion_t_rel_percent": zero}
+    save_checkpoint(checkpoint, model, ckpt.target_mean, ckpt.target_cov, prov)
+    return metrics

@@ -1,0 +1,1 @@
+"""Forward-only inference over sequences (torch or onnxruntime) and trajectory integration."""

@@ -1,0 +1,86 @@
+"""Run a VO model over a frame range: per-pair xi and the integrated trajectory.
+
+Two backends compute the same thing: ``torch`` (encoder batched, then the LSTM) and
+``onnxruntime`` (the exported step graph, one pair at a time), which is the faster of the two on
+CPUs for forward-only work.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from avo_xai.errors import AvoXaiError, NumericalError
+from avo_xai.geometry import integrate_xi
+from avo_xai.inference.frames import FrameStack
+from avo_xai.models.vonet import VONet
+
+BACKENDS = ("torch", "onnxruntime")
+
+
+@dataclass
+class SequencePrediction:
+    """xi[k] is the increment from frame frames[k] to frames[k+1]; poses[k] the pose of frames[k]."""
+
+    seq: str
+    frames: range
+    xi: np.ndarray  # (N-1, 6)
+    poses: np.ndarray  # (N, 4, 4) camera to world, starting at the start pose
+    backend: str
+    seconds: float
+
+
+def _torch_xi(model: VONet, stack: FrameStack, batch: int, progress: bool) -> np.ndarray:
+    n = len(stack.frames)
+    feats = []
+    with torch.no_grad():
+        for a in tqdm(range(1, n, batch), desc=f"{model.arch} {stack.sequence.seq}", unit="batch",
+                      disable=not progress, leave=False):
+            feats.append(model.features(stack.pairs(a, min(a + batch, n))))
+        f = torch.cat(feats)[None]
+        out, _ = model._lstm(f, None)
+        return model.decode(out)[0].double().numpy()
+
+
+def _onnx_xi(session, model: VONet, stack: FrameStack, progress: bool) -> np.ndarray:
+    h, c = (s.numpy() for s in model.zero_state(1, torch.zeros(1)))
+    xis = []
+    for k in tqdm(range(1, len(stack.frames)), desc=f"{model.arch} {stack.sequence.seq} (onnxruntime)",
+                  unit="pair", disable=not progress, leave=False):
+        xi, h, c = session.run(None, {"pair": stack.pairs(k, k + 1).numpy(), "h": h, "c": c})
+        xis.append(xi[0])
+    return np.asarray(xis, dtype=np.float64)
+
+
+def predict_sequence(model: VONet, stack: FrameStack, backend: str = "torch",
+                     onnx_path: str | Path | None = None, start_pose: np.ndarray | None = None,
+                     batch: int = 16, progress: bool = True) -> SequencePrediction:
+    """Run ``model`` over the frames of ``stack`` (the LSTM starts from a zero state)."""
+    if backend not in BACKENDS:
+        raise AvoXaiError(f"unknown backend {backend!r}; choose {' or '.join(BACKENDS)}")
+    if len(stack.frames) < 2:
+        raise AvoXaiError(f"frames {stack.frames.start}:{stack.frames.stop} of sequence {stack.sequence.seq} "
+                          "give no pair; a range needs at least two frames")
+    t0 = time.perf_counter()
+    model.eval()
+    if backend == "torch":
+        xi = _torch_xi(model, stack, batch, progress)
+    else:
+        from avo_xai.models.onnx_export import onnx_session
+
+        if onnx_path is None:
+            raise AvoXaiError("the onnxruntime backend needs an exported model (avo-xai export)")
+        xi = _onnx_xi(onnx_session(onnx_path), model, stack, progress)
+    if not np.all(np.isfinite(xi)):
+        bad = int(np.argmax(~np.isfinite(xi).all(axis=1)))
+        raise NumericalError(f"{model.arch} produced NaN at frame {stack.frames[bad + 1]} of sequence "
+                             f"{stack.sequence.seq}; check the checkpoint and the input images")
+    start = np.eye(4) if start_pose is None else np.asarray(start_pose, float)
+    poses = integrate_xi(xi, start=start)
+    return SequencePrediction(seq=stack.sequence.seq, frames=stack.frames, xi=xi, poses=poses,
+                              backend=backend, seconds=time.perf_counter() - t0)

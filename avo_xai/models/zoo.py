@@ -1,0 +1,65 @@
+"""The shipped models, trained here with ``avo-xai train`` on the built-in training sequences.
+
+A model is named by a zoo name (``avo``, ``deepvo``) or by a checkpoint path anywhere that takes
+``--models``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from avo_xai.errors import CheckpointError
+from avo_xai.models.checkpoint import Checkpoint, load_checkpoint
+from avo_xai.models.vonet import VONet
+
+WEIGHTS_DIR = Path(__file__).parent / "weights"
+ZOO: dict[str, str] = {"avo": "avo-small.pt", "deepvo": "deepvo-small.pt"}
+
+
+def resolve(spec: str) -> Path:
+    """A zoo name or a checkpoint path -> the checkpoint file."""
+    if spec in ZOO:
+        path = WEIGHTS_DIR / ZOO[spec]
+        if not path.is_file():
+            raise CheckpointError(f"the zoo model {spec!r} is not installed ({path} is missing); reinstall "
+                                  "avo-xai or pass a checkpoint path to --models")
+        return path
+    path = Path(spec).expanduser()
+    if not path.exists():
+        raise CheckpointError(f"{spec!r} is neither a zoo model ({', '.join(ZOO)}) nor an existing checkpoint "
+                              "file; `avo-xai zoo` lists the models")
+    return path
+
+
+def load(spec: str) -> tuple[VONet, Checkpoint]:
+    """Build the model named by ``spec`` (zoo name or path), in eval mode."""
+    ckpt = load_checkpoint(resolve(spec))
+    return ckpt.build_model(), ckpt
+
+
+def display_name(spec: str, ckpt: Checkpoint) -> str:
+    """Short name for tables and figures: the zoo name, else arch and file stem."""
+    return spec if spec in ZOO else f"{ckpt.arch}:{Path(spec).stem}"
+
+
+def entries() -> list[dict]:
+    """One row per shipped model: name, architecture, configuration, data, metrics, sha256."""
+    rows = []
+    for name in ZOO:
+        path = WEIGHTS_DIR / ZOO[name]
+        if not path.is_file():
+            rows.append({"name": name, "file": str(path), "installed": False})
+            continue
+        ckpt = load_checkpoint(path)
+        prov = ckpt.provenance
+        rows.append({
+            "name": name, "file": str(path), "installed": True, "arch": ckpt.arch, "config": ckpt.config.name,
+            "input_size": "x".join(map(str, ckpt.input_size)),
+            "parameters": sum(v.numel() for k, v in ckpt.state_dict.items() if not k.startswith("xi_") and v.dtype.is_floating_point and "running" not in k),
+            "training_data": prov.get("data"), "train_seqs": prov.get("train_seqs"),
+            "epochs": prov.get("epochs"), "val_loss": prov.get("val_loss"),
+            "training_minutes": round(prov.get("training_seconds", 0) / 60.0, 1),
+            "metrics": prov.get("metrics", {}), "sha256": ckpt.sha256,
+            "size_mb": round(path.stat().st_size / 1e6, 2),
+        })
+    return rows

@@ -1,0 +1,75 @@
+"""Result folders: every run writes a manifest (command, versions, checkpoint hashes,
+parameters, seeds) beside its tables, arrays and figures, so that later commands can re-plot,
+compare or assemble it without recomputing."""
+
+from __future__ import annotations
+
+import json
+import platform
+import sys
+import time
+from importlib import metadata
+from pathlib import Path
+
+from avo_xai import __version__
+from avo_xai.errors import ResultError
+
+MANIFEST = "manifest.json"
+PACKAGES = ("torch", "captum", "numpy", "pandas", "opencv-python-headless", "matplotlib", "onnxruntime",
+            "onnx", "jinja2", "click")
+
+
+def package_versions() -> dict[str, str]:
+    out = {"avo-xai": __version__, "python": platform.python_version()}
+    for name in PACKAGES:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = "not installed"
+    return out
+
+
+def build_manifest(kind: str, parameters: dict, checkpoints: dict[str, dict] | None = None,
+                   data: dict | None = None, extra: dict | None = None) -> dict:
+    """The manifest of a result folder of ``kind`` (saliency, loss, consistency, evaluate, ...)."""
+    return {
+        "kind": kind,
+        "command": " ".join(["avo-xai"] + sys.argv[1:]) if sys.argv and "avo-xai" in sys.argv[0] else " ".join(sys.argv),
+        "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "versions": package_versions(),
+        "parameters": parameters,
+        "checkpoints": checkpoints or {},
+        "data": data or {},
+        **(extra or {}),
+    }
+
+
+def write_manifest(folder: Path, manifest: dict) -> Path:
+    path = Path(folder) / MANIFEST
+    path.write_text(json.dumps(manifest, indent=2, default=str))
+    return path
+
+
+def read_manifest(folder: str | Path, kinds: tuple[str, ...] | None = None) -> dict:
+    """The manifest of a result folder; a folder without one is not a result folder."""
+    folder = Path(folder)
+    path = folder / MANIFEST
+    if not path.is_file():
+        raise ResultError(f"{folder} is not an avo-xai result folder (no {MANIFEST}); give the --out "
+                          "folder of a saliency, loss, consistency or evaluate run")
+    try:
+        manifest = json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise ResultError(f"{path} is not valid JSON ({err.msg}, line {err.lineno}); rerun the command "
+                          "that wrote it") from None
+    if kinds and manifest.get("kind") not in kinds:
+        raise ResultError(f"{folder} holds a {manifest.get('kind')!r} result, not one of {', '.join(kinds)}")
+    return manifest
+
+
+def checkpoint_record(ckpt) -> dict:
+    """What a manifest says about a model: file, sha256, architecture, configuration, training."""
+    prov = ckpt.provenance or {}
+    return {"path": str(ckpt.path), "sha256": ckpt.sha256, "arch": ckpt.arch, "config": ckpt.config.name,
+            "input_size": list(ckpt.input_size), "trained_on": prov.get("data"),
+            "train_seqs": prov.get("train_seqs"), "epochs": prov.get("epochs")}

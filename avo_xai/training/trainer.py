@@ -1,0 +1,178 @@
+"""The training loop: Adam (the paper's optimiser and learning rate), random sub-sequences of
+random lengths, 5 % held out for validation, early stopping, resumable state, seeded."""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from avo_xai._fs import atomic_file
+from avo_xai.errors import AvoXaiError, NumericalError
+from avo_xai.models.checkpoint import save_checkpoint
+from avo_xai.models.config import ModelConfig
+from avo_xai.models.vonet import VONet
+from avo_xai.training.data import SequenceData, WindowSampler, load_sequence_data, make_batch
+from avo_xai.training.loss import PaperLoss, target_statistics
+
+
+@dataclass
+class TrainSettings:
+    """Every knob of a training run (stored in the checkpoint's provenance)."""
+
+    arch: str
+    config: ModelConfig
+    train_seqs: tuple[str, ...]
+    data_root: str
+    data_label: str
+    camera: str | None = None
+    epochs: int = 30
+    batch_size: int = 8
+    min_len: int = 4
+    max_len: int = 12
+    lr: float = 1e-4
+    val_fraction: float = 0.05
+    patience: int = 6
+    flip: float = 0.0  # probability of mirroring a window (0: none, as in the paper)
+    seed: int = 0
+    threads: int | None = None
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["config"] = self.config.to_dict()
+        d["train_seqs"] = list(self.train_seqs)
+        return d
+
+
+@dataclass
+class TrainResult:
+    checkpoint: Path
+    sha256: str
+    epochs_run: int
+    best_epoch: int
+    best_val_loss: float
+    seconds: float
+    history: list[dict] = field(default_factory=list)
+    stopped_early: bool = False
+
+
+def state_path(out: Path) -> Path:
+    """Where the resumable training state of ``out`` lives (weights, optimiser, counters)."""
+    return out.with_name(out.name + ".state")
+
+
+def _validate(model: VONet, criterion: PaperLoss, data: list[SequenceData], batches) -> float:
+    model.eval()
+    total, count = 0.0, 0
+    with torch.no_grad():
+        for windows in batches:
+            pairs, T = make_batch(data, windows)
+            xi, _ = model(pairs)
+            loss = criterion(xi, T)
+            total += float(loss.sum())
+            count += loss.numel()
+    return total / max(count, 1)
+
+
+def train(settings: TrainSettings, out: str | os.PathLike, resume: bool = False,
+          progress: bool = True) -> TrainResult:
+    """Train and write the best model (by validation loss) to ``out``."""
+    out = Path(out)
+    t_start = time.perf_counter()
+    torch.set_num_threads(settings.threads or os.cpu_count() or 1)
+    torch.manual_seed(settings.seed)
+    size = tuple(settings.config.input_size)
+    data = [load_sequence_data(Path(settings.data_root), s, size, settings.camera, progress)
+            for s in settings.train_seqs]
+    sampler = WindowSampler([d.n_pairs for d in data], settings.min_len, settings.max_len,
+                            settings.batch_size, settings.val_fraction, seed=settings.seed)
+    train_targets = np.concatenate([d.xi_star[m] for d, m in zip(data, sampler.train_mask)])
+    mean, cov = target_statistics(train_targets)
+    model = VONet(settings.arch, settings.config)
+    model.set_target_statistics(torch.as_tensor(mean), torch.as_tensor(np.sqrt(np.diag(cov))))
+    model.to(memory_format=torch.channels_last)  # about 1.5x faster convolutions on CPUs
+    criterion = PaperLoss(cov)
+    opt = torch.optim.Adam(model.parameters(), lr=settings.lr)
+    start_epoch, best, best_epoch, since_best, history = 0, float("inf"), -1, 0, []
+    spath = state_path(out)
+    if resume:
+        if not spath.is_file():
+            raise AvoXaiError(f"nothing to resume: {spath} does not exist; drop --resume to start afresh")
+        state = torch.load(spath, map_location="cpu", weights_only=False)
+        if state["settings"] != settings.to_dict():
+            raise AvoXaiError(f"{spath} was written with other settings; resume with the same options "
+                              "or drop --resume")
+        model.load_state_dict(state["model"])
+        opt.load_state_dict(state["optimizer"])
+        start_epoch, best, best_epoch = state["epoch"], state["best"], state["best_epoch"]
+        since_best, history = state["since_best"], state["history"]
+        torch.set_rng_state(state["torch_rng"])
+    elif spath.exists() or out.exists():
+        pass  # a fresh run overwrites; --resume continues instead
+    provenance = {
+        "data": settings.data_label, "data_root": settings.data_root, "train_seqs": list(settings.train_seqs),
+        "n_train_pairs": sampler.n_train_pairs, "n_val_pairs": sampler.n_val_pairs,
+        "settings": settings.to_dict(),
+    }
+    flip_rng = np.random.default_rng(settings.seed + 7)
+    stopped_early = False
+    for epoch in range(start_epoch, settings.epochs):
+        model.train()
+        batches = sampler.train_batches(settings.seed * 100003 + epoch)
+        running = None
+        bar = tqdm(batches, desc=f"{settings.arch} epoch {epoch + 1}/{settings.epochs}", unit="batch",
+                   disable=not progress, leave=False)
+        for windows in bar:
+            flip = flip_rng.random(len(windows)) < settings.flip
+            pairs, T = make_batch(data, windows, flip if settings.flip > 0 else None)
+            xi, _ = model(pairs)
+            loss = criterion(xi, T).mean()
+            if not torch.isfinite(loss):
+                raise NumericalError(f"training loss became {float(loss)} at epoch {epoch + 1}; lower --lr "
+                                     f"or resume from {spath} with other settings")
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            running = float(loss) if running is None else 0.95 * running + 0.05 * float(loss)
+            bar.set_postfix(loss=f"{running:.3f}")
+        bar.close()
+        val = _validate(model, criterion, data, sampler.val_batches())
+        history.append({"epoch": epoch + 1, "train_loss": running, "val_loss": val,
+                        "seconds": round(time.perf_counter() - t_start, 1)})
+        improved = val < best
+        if improved:
+            best, best_epoch, since_best = val, epoch + 1, 0
+            save_checkpoint(out, model, mean, cov, provenance | {
+                "epochs": epoch + 1, "best_epoch": best_epoch, "val_loss": best, "history": history})
+        else:
+            since_best += 1
+        if progress:
+            tqdm.write(f"epoch {epoch + 1}: train {running:.4f}  val {val:.4f}" + ("  (best)" if improved else ""))
+        with atomic_file(spath, "wb") as fh:
+            torch.save({"settings": settings.to_dict(), "model": model.state_dict(), "optimizer": opt.state_dict(),
+                        "epoch": epoch + 1, "best": best, "best_epoch": best_epoch, "since_best": since_best,
+                        "history": history, "torch_rng": torch.get_rng_state()}, fh)
+        if since_best >= settings.patience:
+            stopped_early = True
+            break
+    if best_epoch < 0:
+        raise AvoXaiError(f"no epoch was run (the state in {spath} is already at epoch {start_epoch}); "
+                          "raise --epochs to continue")
+    # the final provenance records the whole run, not only the epochs up to the best one
+    from avo_xai.models.checkpoint import load_checkpoint
+
+    ckpt = load_checkpoint(out)
+    model.load_state_dict(ckpt.state_dict)
+    sha = save_checkpoint(out, model, mean, cov, ckpt.provenance | {
+        "epochs": len(history), "history": history, "stopped_early": stopped_early,
+        "training_seconds": round(time.perf_counter() - t_start, 1)})
+    (out.with_name(out.name + ".history.json")).write_text(json.dumps(history, indent=1))
+    return TrainResult(checkpoint=out, sha256=sha, epochs_run=len(history), best_epoch=best_epoch,
+                       best_val_loss=best, seconds=time.perf_counter() - t_start, history=history,
+                       stopped_early=stopped_early)

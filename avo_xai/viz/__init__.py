@@ -1,0 +1,1 @@
+"""Figures and overlays: pure numpy / OpenCV / matplotlib functions that know nothing of models."""

@@ -1,0 +1,108 @@
+"""Saliency overlays as in the paper: the intensity of red is |attribution|, drawn over the
+original frame at its native resolution. Pure numpy / OpenCV; nothing here knows of models.
+
+Colour order is explicit: every function takes and returns RGB uint8; only the writers convert
+to OpenCV's BGR at the file boundary.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+RED_RGB = np.array([255.0, 0.0, 0.0], np.float32)
+
+
+def to_native(saliency: np.ndarray, native_hw: tuple[int, int]) -> np.ndarray:
+    """Upsample a map from the network input size to the frame's native (H, W), bilinearly."""
+    h, w = native_hw
+    if saliency.shape == (h, w):
+        return saliency.astype(np.float32)
+    return cv2.resize(saliency.astype(np.float32), (w, h), interpolation=cv2.INTER_LINEAR)
+
+
+def shared_clip(maps: Iterable[np.ndarray], percentile: float = 99.0) -> float:
+    """One colour scale for a whole set of maps (a frame range, several models): the given
+    percentile of all their values, so that equal red means equal attribution everywhere."""
+    values = np.concatenate([np.asarray(m, np.float32).ravel() for m in maps])
+    clip = float(np.percentile(values, percentile)) if values.size else 0.0
+    return clip if clip > 0 else float(values.max(initial=0.0)) or 1.0
+
+
+def red_overlay(rgb: np.ndarray, saliency: np.ndarray, clip: float, strength: float = 0.9,
+                desaturate: float = 0.6) -> np.ndarray:
+    """Blend red into a desaturated frame with opacity |saliency| / clip (clipped to 1)."""
+    if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:
+        raise ValueError("rgb must be an (H, W, 3) uint8 RGB image")
+    sal = to_native(saliency, rgb.shape[:2])
+    img = rgb.astype(np.float32)
+    gray = img.mean(axis=2, keepdims=True)
+    base = (img * (1 - desaturate) + gray * desaturate) * 0.85
+    a = np.clip(np.abs(sal) / max(clip, 1e-30), 0.0, 1.0)[..., None] * strength
+    return np.clip(base * (1 - a) + RED_RGB * a, 0, 255).astype(np.uint8)
+
+
+def label_image(rgb: np.ndarray, text: str, height: int = 22) -> np.ndarray:
+    """Add a caption strip above an RGB image."""
+    strip = np.full((height, rgb.shape[1], 3), 255, np.uint8)
+    cv2.putText(strip, text, (6, height - 7), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (20, 20, 20), 1, cv2.LINE_AA)
+    return np.vstack([strip, rgb])
+
+
+def side_by_side(panels: Sequence[tuple[str, np.ndarray]], gap: int = 6) -> np.ndarray:
+    """Captioned RGB panels in a row (AVO | DeepVO ...), padded to one height."""
+    captioned = [label_image(img, title) for title, img in panels]
+    h = max(p.shape[0] for p in captioned)
+    out = []
+    for k, p in enumerate(captioned):
+        if p.shape[0] < h:
+            p = np.vstack([p, np.full((h - p.shape[0], p.shape[1], 3), 255, np.uint8)])
+        out.append(p)
+        if k < len(captioned) - 1:
+            out.append(np.full((h, gap, 3), 255, np.uint8))
+    return np.hstack(out)
+
+
+def stack_rows(rows: Sequence[np.ndarray], gap: int = 6) -> np.ndarray:
+    w = max(r.shape[1] for r in rows)
+    out = []
+    for k, r in enumerate(rows):
+        if r.shape[1] < w:
+            r = np.hstack([r, np.full((r.shape[0], w - r.shape[1], 3), 255, np.uint8)])
+        out.append(r)
+        if k < len(rows) - 1:
+            out.append(np.full((gap, w, 3), 255, np.uint8))
+    return np.vstack(out)
+
+
+def write_png(path: str | Path, rgb: np.ndarray) -> None:
+    if not cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)):
+        raise OSError(f"could not write {path}")
+
+
+def write_animation(path: str | Path, frames: Sequence[np.ndarray], fps: float = 5.0) -> Path:
+    """An animated GIF (cv2.Animation) or MP4 (cv2.VideoWriter, mp4v) of RGB frames."""
+    path = Path(path)
+    if not frames:
+        raise ValueError("no frames to animate")
+    bgr = [cv2.cvtColor(f, cv2.COLOR_RGB2BGR) for f in frames]
+    if path.suffix.lower() == ".gif":
+        anim = cv2.Animation()
+        anim.frames = bgr
+        anim.durations = [int(round(1000 / fps))] * len(bgr)
+        if not cv2.imwriteanimation(str(path), anim):
+            raise OSError(f"could not write {path}")
+    elif path.suffix.lower() == ".mp4":
+        h, w = bgr[0].shape[:2]
+        writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
+        if not writer.isOpened():
+            raise OSError(f"OpenCV cannot write MP4 here ({path}); write a .gif instead")
+        for f in bgr:
+            writer.write(f)
+        writer.release()
+    else:
+        raise ValueError(f"animation must be .gif or .mp4, not {path.suffix}")
+    return path
