@@ -96,6 +96,10 @@ class SequenceIG:
         self._ig = IntegratedGradients(self._forward)
 
     def _forward(self, prev, cur, h, c, T_star):
+        if h.dim() != 3 or h.shape[0] != prev.shape[0] or h.shape[1:] != (self.model.config.lstm_layers,
+                                                                           self.model.config.lstm_hidden):
+            raise AvoXaiError(f"recurrent state of shape {tuple(h.shape)} does not fit a batch of "
+                              f"{prev.shape[0]}: states must be batch-first (B, layers, hidden)")
         pair = torch.cat([prev, cur], dim=1).contiguous(memory_format=torch.channels_last)
         f = self._features(pair)
         out, _ = self.model._lstm(f.unsqueeze(1), (h, c))

@@ -19,6 +19,11 @@ COMMANDS: dict[str, str] = {
     "evaluate": "avo_xai.cli.evaluate_cmd:evaluate",
     "export": "avo_xai.cli.export_cmd:export",
     "zoo": "avo_xai.cli.zoo_cmd:zoo",
+    "saliency": "avo_xai.cli.saliency_cmd:saliency",
+    "loss": "avo_xai.cli.loss_cmd:loss",
+    "consistency": "avo_xai.cli.consistency_cmd:consistency",
+    "report": "avo_xai.cli.report_cmd:report",
+    "demo": "avo_xai.cli.demo_cmd:demo",
 }
 
 

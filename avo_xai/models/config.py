@@ -50,9 +50,9 @@ class ModelConfig:
 CONFIGS: dict[str, ModelConfig] = {
     # exactly the paper: FlowNetS widths, d_k = d_v = 128, one head, 2 x 1024 LSTM, (218, 720)
     "paper": ModelConfig(name="paper"),
-    # the shipped CPU models: a quarter of the channels, at the built-in data's 128 x 416
+    # the shipped CPU models: a quarter of the channels, at 3/4 of the built-in data's 128 x 416
     "small": ModelConfig(name="small", width=0.25, lstm_hidden=192, attention_dk=32,
-                         attention_dv=32, input_size=(128, 416)),
+                         attention_dv=32, input_size=(96, 312)),
     # tests and quick experiments
     "tiny": ModelConfig(name="tiny", width=0.125, lstm_hidden=32, attention_dk=16,
                         attention_dv=16, input_size=(32, 104)),

@@ -62,7 +62,7 @@ class WindowSampler:
     """
 
     def __init__(self, pair_counts: list[int], min_len: int, max_len: int, batch_size: int,
-                 val_fraction: float = 0.05, block: int = 50, seed: int = 0) -> None:
+                 val_fraction: float = 0.05, block: int = 25, seed: int = 0) -> None:
         if not 1 <= min_len <= max_len:
             raise ValueError("need 1 <= min_len <= max_len")
         self.min_len, self.max_len, self.batch_size = min_len, max_len, batch_size

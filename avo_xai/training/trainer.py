@@ -42,6 +42,7 @@ class TrainSettings:
     flip: float = 0.0  # probability of mirroring a window (0: none, as in the paper)
     seed: int = 0
     threads: int | None = None
+    lr_decay: bool = False  # cosine decay of the learning rate to 5 % over the epochs
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -99,6 +100,8 @@ def train(settings: TrainSettings, out: str | os.PathLike, resume: bool = False,
     model.to(memory_format=torch.channels_last)  # about 1.5x faster convolutions on CPUs
     criterion = PaperLoss(cov)
     opt = torch.optim.Adam(model.parameters(), lr=settings.lr)
+    sched = (torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=settings.epochs, eta_min=0.05 * settings.lr)
+             if settings.lr_decay else None)
     start_epoch, best, best_epoch, since_best, history = 0, float("inf"), -1, 0, []
     spath = state_path(out)
     if resume:
@@ -110,6 +113,8 @@ def train(settings: TrainSettings, out: str | os.PathLike, resume: bool = False,
                               "or drop --resume")
         model.load_state_dict(state["model"])
         opt.load_state_dict(state["optimizer"])
+        if sched is not None and state.get("scheduler"):
+            sched.load_state_dict(state["scheduler"])
         start_epoch, best, best_epoch = state["epoch"], state["best"], state["best_epoch"]
         since_best, history = state["since_best"], state["history"]
         torch.set_rng_state(state["torch_rng"])
@@ -142,6 +147,8 @@ def train(settings: TrainSettings, out: str | os.PathLike, resume: bool = False,
             running = float(loss) if running is None else 0.95 * running + 0.05 * float(loss)
             bar.set_postfix(loss=f"{running:.3f}")
         bar.close()
+        if sched is not None:
+            sched.step()
         val = _validate(model, criterion, data, sampler.val_batches())
         history.append({"epoch": epoch + 1, "train_loss": running, "val_loss": val,
                         "seconds": round(time.perf_counter() - t_start, 1)})
@@ -156,6 +163,7 @@ def train(settings: TrainSettings, out: str | os.PathLike, resume: bool = False,
             tqdm.write(f"epoch {epoch + 1}: train {running:.4f}  val {val:.4f}" + ("  (best)" if improved else ""))
         with atomic_file(spath, "wb") as fh:
             torch.save({"settings": settings.to_dict(), "model": model.state_dict(), "optimizer": opt.state_dict(),
+                        "scheduler": sched.state_dict() if sched is not None else None,
                         "epoch": epoch + 1, "best": best, "best_epoch": best_epoch, "since_best": since_best,
                         "history": history, "torch_rng": torch.get_rng_state()}, fh)
         if since_best >= settings.patience:

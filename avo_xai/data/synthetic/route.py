@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from avo_xai.data.synthetic.city import LANE_WIDTH, Street
+from avo_xai.data.synthetic.noise import lowpass, smooth_noise
 
 CAMERA_HEIGHT = 1.65  # metres above the road, as KITTI's camera 0
 ACCEL = 0.014  # m / frame^2 (1.4 m/s^2 at 10 Hz)
@@ -199,15 +200,6 @@ def _append_line(pts: list[np.ndarray], a: np.ndarray, b: np.ndarray) -> None:
     pts.append(a + (b - a) * np.linspace(0, 1, n, endpoint=False)[:, None])
 
 
-def _smooth_noise(rng: np.random.Generator, n: int, scale: float, amplitude: float) -> np.ndarray:
-    """Band-limited noise with correlation length ``scale`` samples and the given std."""
-    k = max(1, int(scale))
-    raw = rng.standard_normal(n + 4 * k)
-    kernel = np.exp(-0.5 * (np.arange(-2 * k, 2 * k + 1) / k) ** 2)
-    out = np.convolve(raw, kernel / kernel.sum(), mode="valid")[:n]
-    return out / (out.std() + 1e-12) * amplitude
-
-
 def drive(rng: np.random.Generator, route: Route, n_frames: int, stop_probability: float = 0.2) -> EgoMotion:
     """Simulate the ego car along the route for ``n_frames`` frames (10 Hz)."""
     path = route.path
@@ -215,7 +207,7 @@ def drive(rng: np.random.Generator, route: Route, n_frames: int, stop_probabilit
     v_lim = np.full_like(grid, 1.2)
     for (a, b) in route.edge_s:  # a target speed per street, kept into the next intersection
         v_lim[(grid >= a) & (grid <= b + 30)] = rng.uniform(0.95, 1.55)
-    v_lim = np.minimum(v_lim * (1.0 + _smooth_noise(rng, len(grid), 400, 0.06)), MAX_SPEED)
+    v_lim = np.minimum(v_lim * (1.0 + smooth_noise(rng, len(grid), 400, 0.06)), MAX_SPEED)
     curvature_limit = np.sqrt(LATERAL_ACCEL / np.maximum(np.abs(path.curvature), 1e-6))
     v_lim = np.minimum(v_lim, curvature_limit)
     ds = np.diff(grid, append=grid[-1])
@@ -261,16 +253,18 @@ def drive(rng: np.random.Generator, route: Route, n_frames: int, stop_probabilit
     accel = np.gradient(speed)
     xz, heading, curvature = path.at(s)
     # lane keeping wobble: a slow lateral offset (metres) that also perturbs the heading
-    lateral = _smooth_noise(rng, len(grid), 300, 0.12)
+    lateral = smooth_noise(rng, len(grid), 300, 0.12)
     lat = np.interp(s, grid, lateral)
     dlat = np.interp(s, grid, np.gradient(lateral, grid))
     right = np.stack([np.cos(heading), -np.sin(heading)], axis=-1)
     xz = xz + right * lat[:, None]
     yaw = heading + np.arctan(dlat)  # drifting right (dlat > 0) turns the nose right
-    undulation = _smooth_noise(rng, len(grid), 150, 0.0035)
-    pitch = 0.35 * _lowpass(accel, 3) + np.interp(s, grid, undulation) + _smooth_noise(rng, n_frames, 6, 0.0008)
-    roll = -0.3 * speed**2 * curvature + _smooth_noise(rng, n_frames, 8, 0.0012)
-    height = CAMERA_HEIGHT + _smooth_noise(rng, n_frames, 5, 0.006) * (speed > 0.05)
+    undulation = smooth_noise(rng, len(grid), 150, 0.0035)
+    pitch = 0.35 * lowpass(accel, 3) + np.interp(s, grid, undulation) + smooth_noise(rng, n_frames, 6, 0.0008)
+    # body roll follows the lateral acceleration with the lag of the suspension (no roll-rate spikes
+    # where a straight meets an arc)
+    roll = lowpass(-0.3 * speed**2 * curvature, 3) + smooth_noise(rng, n_frames, 8, 0.0012)
+    height = CAMERA_HEIGHT + smooth_noise(rng, n_frames, 5, 0.006) * (speed > 0.05)
     cam = np.tile(np.eye(4), (n_frames, 1, 1))
     cam[:, :3, :3] = rotation_yaw_pitch_roll(yaw, pitch, roll)
     cam[:, 0, 3] = xz[:, 0]
@@ -278,12 +272,6 @@ def drive(rng: np.random.Generator, route: Route, n_frames: int, stop_probabilit
     cam[:, 2, 3] = xz[:, 1]
     return EgoMotion(s=s, speed=speed, xz=xz, yaw=yaw, pitch=pitch, roll=roll, height=height,
                      stopped=stopped, cam_to_map=cam)
-
-
-def _lowpass(x: np.ndarray, k: int) -> np.ndarray:
-    kernel = np.exp(-0.5 * (np.arange(-3 * k, 3 * k + 1) / max(k, 1)) ** 2)
-    kernel /= kernel.sum()
-    return np.convolve(np.pad(x, 3 * k, mode="edge"), kernel, mode="valid")
 
 
 def rotation_yaw_pitch_roll(yaw: np.ndarray, pitch: np.ndarray, roll: np.ndarray) -> np.ndarray:

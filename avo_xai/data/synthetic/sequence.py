@@ -8,6 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from avo_xai.data.synthetic.city import build_city, populate
+from avo_xai.data.synthetic.noise import smooth_noise
 from avo_xai.data.synthetic.raycast import PinholeCamera, cast
 from avo_xai.data.synthetic.render import Lighting, RenderedFrame, Shader, shade_frame
 from avo_xai.data.synthetic.route import drive, plan_route
@@ -39,11 +40,7 @@ class SequenceSpec:
 
 def _exposure_schedule(rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray]:
     """Slow auto-exposure drift plus rare bursts of over-exposure (saturated frames)."""
-    k = 60
-    raw = rng.standard_normal(n + 4 * k)
-    kern = np.exp(-0.5 * (np.arange(-2 * k, 2 * k + 1) / k) ** 2)
-    drift = np.convolve(raw, kern / kern.sum(), mode="valid")[:n]
-    gain = 1.0 + 0.12 * drift / (drift.std() + 1e-9)
+    gain = 1.0 + smooth_noise(rng, n, 60, 0.12)
     saturated = np.zeros(n, bool)
     t = int(rng.integers(40, 200))
     while t < n:

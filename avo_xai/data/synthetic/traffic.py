@@ -11,7 +11,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from avo_xai.data.synthetic import scene as S
-from avo_xai.data.synthetic.city import CAR_COLOURS, LANE_WIDTH, Street, add_car
+from avo_xai.data.synthetic.city import CAR_COLOURS, Street, add_car
+from avo_xai.data.synthetic.noise import smooth_noise
 from avo_xai.data.synthetic.route import DIRECTIONS, EgoMotion, Route
 from avo_xai.data.synthetic.scene import BoxBuilder, Boxes
 
@@ -54,12 +55,7 @@ def _vehicle_kind(rng) -> tuple[str, float]:
 
 def _speed_profile(rng, n: int, mean: float) -> np.ndarray:
     """Per-frame speed that wanders around ``mean`` (never negative)."""
-    k = 40
-    raw = rng.standard_normal(n + 4 * k)
-    kern = np.exp(-0.5 * (np.arange(-2 * k, 2 * k + 1) / k) ** 2)
-    wob = np.convolve(raw, kern / kern.sum(), mode="valid")[:n]
-    wob = wob / (wob.std() + 1e-9) * 0.08 * mean
-    return np.maximum(mean + wob, 0.05)
+    return np.maximum(mean + smooth_noise(rng, n, 40, 0.08 * mean), 0.05)
 
 
 def plan_traffic(rng: np.random.Generator, route: Route, ego: EgoMotion, streets_x: list[Street],

@@ -18,7 +18,7 @@ from tqdm.auto import tqdm
 from avo_xai.data.poses import write_pose_file
 from avo_xai.data.synthetic.sequence import FRAME_RATE, SequenceSpec, SyntheticSequence
 
-GENERATOR_VERSION = "1"
+GENERATOR_VERSION = "2"
 PNG = [cv2.IMWRITE_PNG_COMPRESSION, 6]
 _CHUNK = 12  # frames per worker task
 

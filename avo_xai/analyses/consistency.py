@@ -1,0 +1,118 @@
+"""Salient-category consistency (the paper's consistency analysis, made quantitative): per model,
+frame and semantic category the attribution mass, its share of the frame's total, the category's
+area share and their ratio (density); the top salient category per frame and how stable it is."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import pandas as pd
+
+from avo_xai.attribution.result import AttributionResult
+
+COLUMNS = ["model", "frame", "category", "mass", "share", "area_share", "density"]
+
+
+@dataclass
+class ConsistencyResult:
+    seq: str
+    table: pd.DataFrame  # COLUMNS
+    label_colors: dict[str, tuple[int, int, int]]
+    origin: str = ""
+    notes: list[str] = field(default_factory=list)
+
+    def top(self) -> pd.DataFrame:
+        """The top salient category (largest share) of every (model, frame)."""
+        idx = self.table.groupby(["model", "frame"], sort=False)["share"].idxmax()
+        return self.table.loc[idx, ["model", "frame", "category", "share"]].reset_index(drop=True)
+
+    def summary(self) -> pd.DataFrame:
+        """Per model: top-category switches, the dominant category and its share of frames,
+        entropy (bits) of the top-category distribution."""
+        rows = []
+        for model, g in self.top().groupby("model", sort=False):
+            cats = g.sort_values("frame")["category"].to_numpy()
+            counts = pd.Series(cats).value_counts()
+            p = counts.to_numpy() / len(cats)
+            rows.append({"model": model, "frames": len(cats),
+                         "switches": int((cats[1:] != cats[:-1]).sum()),
+                         "switch_rate": float((cats[1:] != cats[:-1]).mean()) if len(cats) > 1 else 0.0,
+                         "dominant": counts.index[0], "dominant_share": float(p[0]),
+                         "entropy_bits": float(-(p * np.log2(p)).sum())})
+        return pd.DataFrame(rows)
+
+    def _repr_html_(self) -> str:
+        return f"<b>ConsistencyResult</b> sequence {self.seq}" + self.summary().to_html(
+            index=False, float_format=lambda v: f"{v:.3g}")
+
+
+def category_table(result: AttributionResult, labels_of) -> pd.DataFrame:
+    """Rows of COLUMNS for one model; ``labels_of(frame, size)`` gives the label mask (values
+    of ``label_set``) at the attribution size. Both frames of the pair count, each with its own
+    mask, so shares of a (model, frame) sum to 1."""
+    size = tuple(result.input_size)
+    rows = []
+    for fa in result.frames:
+        parts = ((np.abs(fa.prev).sum(0), labels_of(fa.frame - 1, size)),
+                 (np.abs(fa.cur).sum(0), labels_of(fa.frame, size)))
+        total = sum(m.sum() for m, _ in parts)
+        n_pix = sum(lab.size for _, lab in parts)
+        values = np.unique(np.concatenate([lab.ravel() for _, lab in parts]))
+        for v in values:
+            mass = float(sum(m[lab == v].sum() for m, lab in parts))
+            area = float(sum((lab == v).sum() for _, lab in parts)) / n_pix
+            share = mass / total if total > 0 else 0.0
+            rows.append({"model": result.model, "frame": fa.frame, "category": int(v), "mass": mass,
+                         "share": share, "area_share": area, "density": share / area if area > 0 else np.nan})
+    return pd.DataFrame(rows, columns=COLUMNS)
+
+
+def run_consistency(results: dict[str, AttributionResult], segmentation, seq: str) -> ConsistencyResult:
+    """Category masses of every model's attributions over the masks of ``segmentation``."""
+    segmentation.require(sorted({t for r in results.values() for fa in r.frames for t in (fa.frame - 1, fa.frame)}))
+    tables = [category_table(r, segmentation.labels) for r in results.values()]
+    table = pd.concat(tables, ignore_index=True)
+    ls = segmentation.label_set
+    table["category"] = [ls.name_of(int(v)) for v in table["category"]]
+    # one row per (model, frame, category name): label sets may map several values to one name
+    table = table.groupby(["model", "frame", "category"], sort=False, as_index=False).agg(
+        mass=("mass", "sum"), share=("share", "sum"), area_share=("area_share", "sum"))
+    table["density"] = table["share"] / table["area_share"].where(table["area_share"] > 0)
+    colors = {name: tuple(int(c) for c in ls.color_of(name)) for name in table["category"].unique()}
+    return ConsistencyResult(seq=seq, table=table[COLUMNS], label_colors=colors, origin=segmentation.origin,
+                             notes=list(segmentation.notes))
+
+
+def write_consistency(result: ConsistencyResult, run, out, source, segmentation) -> "Path":
+    """consistency.csv, top.csv, summary.csv, category means, moving share, timeline, report."""
+    import json
+    from pathlib import Path
+
+    from avo_xai._fs import atomic_dir
+    from avo_xai.analyses.moving import moving_share, moving_summary
+    from avo_xai.report.html import figure_to_png, render_report
+    from avo_xai.report.sections import figures, sections
+    from avo_xai.results import build_manifest, checkpoint_record, write_manifest
+
+    with atomic_dir(out) as tmp:
+        result.table.to_csv(tmp / "consistency.csv", index=False)
+        result.top().to_csv(tmp / "top.csv", index=False)
+        result.summary().to_csv(tmp / "summary.csv", index=False)
+        means = result.table.groupby(["model", "category"], sort=False)[["share", "area_share", "density"]].mean()
+        means.reset_index().sort_values(["model", "share"], ascending=[True, False]).to_csv(
+            tmp / "category_means.csv", index=False)
+        (tmp / "categories.json").write_text(json.dumps({k: list(v) for k, v in result.label_colors.items()}))
+        per_frame = pd.concat([moving_share(r, segmentation.moving) for r in run.results.values()], ignore_index=True)
+        per_frame.to_csv(tmp / "moving_share.csv", index=False)
+        moving_summary(per_frame).to_csv(tmp / "moving_share_summary.csv", index=False)
+        params = {"seq": result.seq, "frames": f"{run.frames.start}:{run.frames.stop}", **run.settings.to_dict()}
+        write_manifest(tmp, build_manifest(
+            "consistency", params, checkpoints={n: checkpoint_record(c) for n, c in run.checkpoints.items()},
+            data={"source": source.label, "root": str(source.root), "masks": result.origin},
+            extra={"origin": result.origin, "moving_origin": segmentation.moving_origin,
+                   "notes": result.notes, "cache_hits": run.cache_hits, "models": run.models}))
+        for name, fig in figures(tmp):
+            (tmp / f"{name}.png").write_bytes(figure_to_png(fig, dpi=150))
+        render_report(tmp / "report.html", f"Consistency: sequence {result.seq}", sections(tmp), subtitle=source.label)
+    return Path(out)

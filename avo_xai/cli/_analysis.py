@@ -1,0 +1,56 @@
+"""Shared steps of the analysis commands: models, sequence and frame range, moving objects."""
+
+from __future__ import annotations
+
+from avo_xai.errors import AvoXaiError
+
+
+def load_models(specs: list[str]) -> dict:
+    from avo_xai.models import zoo
+
+    loaded = {}
+    for spec in specs:
+        model, ckpt = zoo.load(spec)
+        name = zoo.display_name(spec, ckpt)
+        if name in loaded:
+            raise AvoXaiError(f"--models names {name} twice; give each model once")
+        loaded[name] = (model, ckpt)
+    return loaded
+
+
+def open_sequence(source, seq: str, camera: str | None, frame_range: str | None, target: str | None = None):
+    """The sequence and a validated frame range (frames need a predecessor: the range starts at 1)."""
+    from avo_xai.data.kitti import KittiOdometry
+
+    sequence = KittiOdometry(source.root).sequence(seq, camera=camera)
+    frames = sequence.frames(frame_range)
+    if frames.start == 0:
+        if len(frames) < 2:
+            raise AvoXaiError(f"frames {frame_range}: frame 0 has no previous frame; start at 1 or later")
+        frames = range(1, frames.stop)
+    if target == "loss" and not sequence.has_ground_truth:
+        raise AvoXaiError(f"--target loss needs ground truth: {sequence.ground_truth_note}; choose another target")
+    return sequence, frames
+
+
+def builtin_segmentation(sequence):
+    """The built-in data's own masks (semantics, ground-truth motion), or None on other data."""
+    if "semantic" not in sequence.aux_folders():
+        return None
+    from avo_xai.analyses.segmentation import SegmentationSource
+
+    return SegmentationSource.for_sequence(sequence)
+
+
+def echo_moving_share(folder) -> None:
+    import click
+    import pandas as pd
+
+    path = folder / "moving_share_summary.csv"
+    if not path.is_file():
+        click.echo("moving-object share: no moving-object masks for this data")
+        return
+    for _, r in pd.read_csv(path).iterrows():
+        click.echo(f"{r['model']}: attribution on moving objects {100 * r['mean_share']:.1f}% against "
+                   f"{100 * r['mean_area']:.1f}% of the area (ratio {r['share_to_area_ratio']:.2f}, "
+                   f"{int(r['frames_with_moving_objects'])} frames with moving objects)")

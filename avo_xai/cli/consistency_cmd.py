@@ -1,0 +1,55 @@
+"""``avo-xai consistency``: which semantic categories the models' attributions fall on, over time."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from avo_xai.cli._common import kitti_root_option, models_option, parse_seqs, resolve_data, split_list
+from avo_xai.cli.saliency_cmd import ig_options
+
+
+@click.command()
+@click.option("--seg-masks", type=click.Path(path_type=Path), default=None,
+              help="Folder of label PNGs, one per frame (default on the built-in data: its own masks).")
+@click.option("--class-map", type=click.Path(path_type=Path), default=None, help="JSON class map of the masks.")
+@click.option("--mask-encoding", type=click.Choice(["auto", "ids", "train_ids", "palette"]), default="auto",
+              show_default=True)
+@click.option("--seq", default="07", show_default=True, help="Sequence id.")
+@click.option("--frames", "frame_range", default="100:150", show_default=True, help="START:END (END exclusive).")
+@models_option
+@kitti_root_option
+@click.option("--camera", default=None)
+@ig_options
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=None)
+def consistency(seg_masks, class_map, mask_encoding, seq, frame_range, models, kitti_root, camera, target, baseline,
+                steps, tolerance, max_steps, no_cache, out) -> None:
+    """Attribution mass per category and frame, top-category timelines, stability summary."""
+    from avo_xai.analyses.consistency import run_consistency, write_consistency
+    from avo_xai.analyses.saliency import run_saliency
+    from avo_xai.analyses.segmentation import SegmentationSource
+    from avo_xai.attribution.cache import AttributionCache
+    from avo_xai.attribution.engine import IGSettings
+    from avo_xai.cli._analysis import echo_moving_share, load_models, open_sequence
+
+    (seq_id,) = parse_seqs(seq)[:1]
+    source = resolve_data(kitti_root, [seq_id])
+    sequence, frames = open_sequence(source, seq_id, camera, frame_range, target)
+    segmentation = SegmentationSource.for_sequence(sequence, seg_masks, class_map, mask_encoding)
+    segmentation.require([frames.start - 1, *frames])
+    segmentation.labels(frames.start, (8, 8))  # decode one mask now: unknown labels fail before IG runs
+    loaded = load_models(split_list(models, "--models"))
+    settings = IGSettings(target=target, baseline=baseline, steps=steps, tolerance=tolerance, max_steps=max_steps)
+    run = run_saliency(loaded, sequence, frames, settings, cache=None if no_cache else AttributionCache(),
+                       data_label=source.label)
+    result = run_consistency(run.results, segmentation, seq_id)
+    out = out or Path("runs") / f"consistency-{seq_id}-{frames.start}-{frames.stop}"
+    write_consistency(result, run, out, source, segmentation)
+    for note in result.notes:
+        click.echo(f"note: {note}")
+    click.echo(result.summary().to_string(index=False, float_format=lambda v: f"{v:.3g}"))
+    echo_moving_share(out)
+    if run.cache_hits:
+        click.echo(f"{run.cache_hits} frames came from the attribution cache")
+    click.echo(f"wrote {out}/report.html")

@@ -1,0 +1,43 @@
+"""``avo-xai loss``: frame-to-frame loss traces of VO models beside the moving-object area."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from avo_xai.cli._common import kitti_root_option, models_option, parse_seqs, resolve_data, split_list
+
+
+@click.command()
+@click.option("--seq", required=True, help="Sequence id, e.g. 07.")
+@click.option("--frames", "frame_range", default=None, help="START:END (END exclusive).")
+@models_option
+@kitti_root_option
+@click.option("--camera", default=None)
+@click.option("--seg-masks", type=click.Path(path_type=Path), default=None,
+              help="Masks whose car/person classes give the moving-object area (built-in data: its own).")
+@click.option("--class-map", type=click.Path(path_type=Path), default=None, help="JSON class map of the masks.")
+@click.option("--backend", type=click.Choice(["torch", "onnxruntime"]), default="onnxruntime", show_default=True)
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=None)
+def loss(seq, frame_range, models, kitti_root, camera, seg_masks, class_map, backend, out) -> None:
+    """Per-frame loss, translation and rotation errors; loss.csv, a plot and report.html."""
+    from avo_xai.analyses.loss_trace import run_loss_trace, write_loss_trace
+    from avo_xai.analyses.segmentation import SegmentationSource
+    from avo_xai.cli._analysis import load_models, open_sequence
+    from avo_xai.models.onnx_cache import cached_onnx
+
+    (seq_id,) = parse_seqs(seq)[:1]
+    source = resolve_data(kitti_root, [seq_id])
+    sequence, frames = open_sequence(source, seq_id, camera, frame_range)
+    loaded = load_models(split_list(models, "--models"))
+    segmentation = None
+    if seg_masks is not None or "semantic" in sequence.aux_folders():
+        segmentation = SegmentationSource.for_sequence(sequence, seg_masks, class_map)
+        segmentation.require(list(frames))
+    onnx = {n: cached_onnx(m, c) for n, (m, c) in loaded.items()} if backend == "onnxruntime" else None
+    trace = run_loss_trace(loaded, sequence, frames, backend=backend, onnx_paths=onnx, segmentation=segmentation)
+    out = out or Path("runs") / f"loss-{seq_id}-{frames.start}-{frames.stop}"
+    write_loss_trace(trace, out, source)
+    click.echo(trace.fluctuation().to_string(index=False, float_format=lambda v: f"{v:.4g}"))
+    click.echo(f"wrote {out}/report.html")
