@@ -227,13 +227,15 @@ def test_motion_is_kitti_like(world):
     pitch = np.degrees(np.abs(long.ego.pitch))
     roll = np.degrees(np.abs(long.ego.roll))
     assert 0.05 < pitch.max() < 3.0 and 0.05 < roll.max() < 3.0
-    # driving straight, the heading is steady: lane keeping drifts slowly, it does not jitter
+    # driving straight, the heading wanders smoothly with the driver: it does not jitter
     flat = np.abs(long.route.path.at(long.ego.s)[2]) < 1e-6  # curvature zero at the frame
     straight = flat[:-1] & flat[1:] & (speed[:-1] > 0.5)  # the whole step lies on a straight
     both = straight[:-1] & straight[1:]
     assert both.sum() > 100
     signed = np.degrees(np.arctan2(rel[:, 0, 2], rel[:, 2, 2]))
-    assert np.abs(np.diff(signed)[both]).max() < 0.05  # degrees per frame, frame to frame
+    change = np.abs(np.diff(signed)[both])  # degrees per frame, frame to frame
+    assert np.median(change) < 0.03 and np.percentile(change, 99) < 0.3
+    assert 0.002 < np.median(np.abs(np.radians(signed))) < 0.01  # yet it keeps moving, like KITTI's
     # the camera moves forward along its own optical axis (z), as a car-mounted camera does
     assert np.all(rel[speed[:-1] > 0.3, 2, 3] > 0.25)
 

@@ -5,6 +5,7 @@ area share and their ratio (density); the top salient category per frame and how
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -84,10 +85,9 @@ def run_consistency(results: dict[str, AttributionResult], segmentation, seq: st
                              notes=list(segmentation.notes))
 
 
-def write_consistency(result: ConsistencyResult, run, out, source, segmentation) -> "Path":
+def write_consistency(result: ConsistencyResult, run, out, source, segmentation) -> Path:
     """consistency.csv, top.csv, summary.csv, category means, moving share, timeline, report."""
     import json
-    from pathlib import Path
 
     from avo_xai._fs import atomic_dir
     from avo_xai.analyses.moving import moving_share, moving_summary

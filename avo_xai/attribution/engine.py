@@ -17,8 +17,8 @@ from typing import Callable
 import numpy as np
 import torch
 from captum.attr import IntegratedGradients
-from tqdm.auto import tqdm
 
+from avo_xai._progress import tqdm
 from avo_xai.attribution.baselines import make_baseline
 from avo_xai.attribution.context import RecurrentContext, compute_context
 from avo_xai.attribution.result import AttributionResult, FrameAttribution
@@ -95,20 +95,21 @@ class SequenceIG:
         self.auto_batch = max(1, int(MEMORY_BUDGET_BYTES // max(per_sample, 1)))
         self._ig = IntegratedGradients(self._forward)
 
-    def _forward(self, prev, cur, h, c, T_star):
+    def _forward(self, prev, cur, h, c, T_star, features: Callable | None = None):
         if h.dim() != 3 or h.shape[0] != prev.shape[0] or h.shape[1:] != (self.model.config.lstm_layers,
                                                                            self.model.config.lstm_hidden):
             raise AvoXaiError(f"recurrent state of shape {tuple(h.shape)} does not fit a batch of "
                               f"{prev.shape[0]}: states must be batch-first (B, layers, hidden)")
         pair = torch.cat([prev, cur], dim=1).contiguous(memory_format=torch.channels_last)
-        f = self._features(pair)
+        f = (features or self._features)(pair)
         out, _ = self.model._lstm(f.unsqueeze(1), (h, c))
         return self.target(self.model.decode(out[:, 0]), T_star)
 
     def explained_function(self, prev, cur, state, T_star=None) -> torch.Tensor:
-        """F(x) for one frame (what IG integrates), for checks and notebooks."""
+        """F(x) for one frame (what IG integrates), for checks and notebooks (eager: a compiled
+        encoder would recompile for this batch size)."""
         with torch.no_grad():
-            return self._forward(prev, cur, state[0], state[1], T_star)
+            return self._forward(prev, cur, state[0], state[1], T_star, features=self.model.features)
 
     def attribute_frame(self, prev: torch.Tensor, cur: torch.Tensor, state, frame: int,
                         T_star: torch.Tensor | None = None, steps: int | None = None) -> FrameAttribution:

@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import importlib
+import os
 import sys
+
+os.environ.setdefault("MPLBACKEND", "Agg")  # the CLI only writes files; never open a window
 
 import click
 

@@ -6,8 +6,8 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-from tqdm.auto import tqdm
 
+from avo_xai._progress import tqdm
 from avo_xai.data.frames import resize_rgb
 from avo_xai.data.kitti import KittiSequence
 

@@ -13,8 +13,8 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from tqdm.auto import tqdm
 
+from avo_xai._progress import tqdm
 from avo_xai.errors import AvoXaiError, NumericalError
 from avo_xai.geometry import integrate_xi
 from avo_xai.inference.frames import FrameStack

@@ -55,7 +55,7 @@ def entries() -> list[dict]:
         rows.append({
             "name": name, "file": str(path), "installed": True, "arch": ckpt.arch, "config": ckpt.config.name,
             "input_size": "x".join(map(str, ckpt.input_size)),
-            "parameters": sum(v.numel() for k, v in ckpt.state_dict.items() if not k.startswith("xi_") and v.dtype.is_floating_point and "running" not in k),
+            "parameters": sum(p.numel() for p in ckpt.build_model().parameters()),
             "training_data": prov.get("data"), "train_seqs": prov.get("train_seqs"),
             "epochs": prov.get("epochs"), "val_loss": prov.get("val_loss"),
             "training_minutes": round(prov.get("training_seconds", 0) / 60.0, 1),

@@ -8,15 +8,16 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from tqdm.auto import tqdm
 
+from avo_xai._progress import tqdm
 from avo_xai.data.frames import resize_rgb
 from avo_xai.data.kitti import KittiOdometry
 from avo_xai.errors import DataError
 from avo_xai.geometry import relative_poses, se3_log
 
-#: mirroring the image pair about its vertical axis maps xi = (rho, phi) to xi * FLIP_SIGNS
-FLIP_SIGNS = np.array([-1.0, 1.0, 1.0, 1.0, -1.0, -1.0])
+#: mirroring both frames about the vertical image axis: T -> M T M with M = diag(-1, 1, 1, 1),
+#: that is xi = (rho, phi) -> xi * (-1, 1, 1, 1, -1, -1)
+_MIRROR = torch.diag(torch.tensor([-1.0, 1.0, 1.0, 1.0]))
 
 
 @dataclass
@@ -125,8 +126,7 @@ def make_batch(data: list[SequenceData], windows: list[Window], flip: np.ndarray
         T = d.T_star[w.start:w.start + w.length]
         if flip is not None and flip[k]:
             p = p.flip(-1)
-            m = torch.diag(torch.tensor([-1.0, 1.0, 1.0, 1.0]))
-            T = m @ T @ m
+            T = _MIRROR @ T @ _MIRROR
         pairs.append(p)
         targets.append(T)
     return torch.stack(pairs), torch.stack(targets)

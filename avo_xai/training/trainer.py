@@ -11,8 +11,8 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from tqdm.auto import tqdm
 
+from avo_xai._progress import tqdm
 from avo_xai._fs import atomic_file
 from avo_xai.errors import AvoXaiError, NumericalError
 from avo_xai.models.checkpoint import save_checkpoint

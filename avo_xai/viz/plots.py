@@ -3,15 +3,12 @@ category timelines in the Cityscapes palette. Inputs are plain tables; nothing h
 
 from __future__ import annotations
 
-import matplotlib
+import matplotlib.pyplot as plt
+import numpy as np
+import pandas as pd
+from matplotlib.patches import Patch
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-import pandas as pd  # noqa: E402
-from matplotlib.patches import Patch  # noqa: E402
-
-from avo_xai.viz.trajectories import model_colour  # noqa: E402
+from avo_xai.viz.trajectories import model_colour
 
 
 def loss_figure(table: pd.DataFrame, moving_area: pd.Series | None = None, title: str = "",

@@ -82,10 +82,6 @@ def _make_streets(rng: np.random.Generator, axis: int, count: int) -> list[Stree
     return streets
 
 
-def _nearest(positions: np.ndarray, value: float) -> int:
-    return int(np.argmin(np.abs(positions - value)))
-
-
 class _CityBuilder:
     """Populates the blocks next to a corridor of interest (the ego route) with static boxes."""
 

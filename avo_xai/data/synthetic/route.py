@@ -252,8 +252,10 @@ def drive(rng: np.random.Generator, route: Route, n_frames: int, stop_probabilit
     speed = np.diff(s, append=s[-1] + v[-1])
     accel = np.gradient(speed)
     xz, heading, curvature = path.at(s)
-    # lane keeping wobble: a slow lateral offset (metres) that also perturbs the heading
-    lateral = smooth_noise(rng, len(grid), 300, 0.12)
+    # lane keeping: the driver wanders within the lane (offset std 0.4 m over ~10 m), which keeps
+    # the heading, and so the yaw rate, moving as on real roads (KITTI's median |yaw rate| is
+    # about 0.003 rad a frame); bounded to stay clear of the lane lines
+    lateral = 0.9 * np.tanh(smooth_noise(rng, len(grid), 100, 0.4) / 0.9)  # a soft bound: no kinks
     lat = np.interp(s, grid, lateral)
     dlat = np.interp(s, grid, np.gradient(lateral, grid))
     right = np.stack([np.cos(heading), -np.sin(heading)], axis=-1)
@@ -265,6 +267,13 @@ def drive(rng: np.random.Generator, route: Route, n_frames: int, stop_probabilit
     # where a straight meets an arc)
     roll = lowpass(-0.3 * speed**2 * curvature, 3) + smooth_noise(rng, n_frames, 8, 0.0012)
     height = CAMERA_HEIGHT + smooth_noise(rng, n_frames, 5, 0.006) * (speed > 0.05)
+    # road vibration: the camera shakes with the car (pitch, roll, bounce, sway), more with speed;
+    # sized so that the per-frame se(3) spread comes near KITTI's ground truth (about half of it)
+    shake = 0.1 + 0.9 * np.clip(speed / 0.6, 0.0, 1.0)
+    pitch = pitch + shake * smooth_noise(rng, n_frames, 1, 0.003)
+    roll = roll + shake * smooth_noise(rng, n_frames, 1, 0.0025)
+    height = height + shake * smooth_noise(rng, n_frames, 1, 0.012)
+    xz = xz + right * (shake * smooth_noise(rng, n_frames, 1, 0.015))[:, None]
     cam = np.tile(np.eye(4), (n_frames, 1, 1))
     cam[:, :3, :3] = rotation_yaw_pitch_roll(yaw, pitch, roll)
     cam[:, 0, 3] = xz[:, 0]

@@ -13,12 +13,12 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from tqdm.auto import tqdm
 
+from avo_xai._progress import tqdm
 from avo_xai.data.poses import write_pose_file
 from avo_xai.data.synthetic.sequence import FRAME_RATE, SequenceSpec, SyntheticSequence
 
-GENERATOR_VERSION = "2"
+GENERATOR_VERSION = "4"
 PNG = [cv2.IMWRITE_PNG_COMPRESSION, 6]
 _CHUNK = 12  # frames per worker task
 

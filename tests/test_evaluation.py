@@ -1,0 +1,92 @@
+"""Evaluation over sequences, ONNX export and agreement, the zoo."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import torch
+
+from avo_xai.cli.main import main
+from avo_xai.data.kitti import KittiOdometry
+from avo_xai.inference.frames import FrameStack
+from avo_xai.inference.runner import predict_sequence
+from avo_xai.models.checkpoint import load_checkpoint
+from avo_xai.models.onnx_export import export_step, onnx_session
+
+
+def test_onnx_step_agrees_with_torch(tiny_checkpoints, tmp_path):
+    ckpt = load_checkpoint(tiny_checkpoints["avo"])
+    model = ckpt.build_model()
+    path = export_step(model, tmp_path / "s.onnx")
+    sess = onnx_session(path, threads=1)
+    g = torch.Generator().manual_seed(0)
+    for batch in (1, 3):  # the batch dimension is dynamic
+        pair = torch.rand(batch, 6, *ckpt.input_size, generator=g) - 0.5
+        h = torch.randn(batch, 2, 32, generator=g) * 0.3
+        c = torch.randn(batch, 2, 32, generator=g) * 0.3
+        xi, (h2, c2) = model.step(pair, (h, c))
+        out = sess.run(None, {"pair": pair.numpy(), "h": h.numpy(), "c": c.numpy()})
+        for got, want in zip(out, (xi, h2, c2)):
+            assert np.abs(got - want.detach().numpy()).max() < 1e-4
+
+
+def test_backends_give_the_same_trajectory(tiny_checkpoints, kitti_mini, tmp_path):
+    ckpt = load_checkpoint(tiny_checkpoints["deepvo"])
+    model = ckpt.build_model()
+    seq = KittiOdometry(kitti_mini).sequence("06")
+    stack = FrameStack.load(seq, range(0, 20), ckpt.input_size, progress=False)
+    a = predict_sequence(model, stack, "torch", progress=False)
+    b = predict_sequence(model, stack, "onnxruntime", onnx_path=export_step(model, tmp_path / "d.onnx"),
+                         progress=False)
+    assert a.xi.shape == (19, 6) and np.abs(a.xi - b.xi).max() < 1e-4
+    assert np.allclose(a.poses[0], np.eye(4)) and np.abs(a.poses - b.poses).max() < 1e-3
+
+
+def test_evaluate_cli_writes_the_bundle(tiny_checkpoints, kitti_mini, tmp_path, capsys):
+    root = tmp_path / "kitti"
+    shutil.copytree(kitti_mini, root)
+    shutil.copytree(root / "sequences" / "06", root / "sequences" / "11")  # no poses: like KITTI 11-21
+    out = tmp_path / "ev"
+    models = f"{tiny_checkpoints['avo']},{tiny_checkpoints['deepvo']}"
+    rc = main(["evaluate", "--seq", "06,11", "--models", models, "--kitti-root", str(root), "--out", str(out)])
+    assert rc == 0, capsys.readouterr().err
+    printed = capsys.readouterr().out
+    assert "no ground truth" in printed
+    records = json.loads((out / "metrics.json").read_text())
+    by = {(r["model"], r["seq"]): r for r in records}
+    assert by[("avo:avo-tiny", "11")]["t_rel_percent"] is None and "no ground truth" in by[("avo:avo-tiny", "11")]["note"]
+    # kitti_mini is 60 m long: no 100 m segment, so t_rel is absent with a reason, ATE is there
+    assert by[("zero-motion", "06")]["t_rel_percent"] is None and by[("zero-motion", "06")]["ate_rmse_m"] > 10
+    for m in ("avo:avo-tiny", "deepvo:deepvo-tiny"):
+        for s in ("06", "11"):
+            poses = np.loadtxt(out / m / f"{s}.txt")
+            assert poses.shape == (51, 12)
+    assert (out / "table1.csv").is_file() and "| seq |" in (out / "table1.md").read_text()
+    assert (out / "trajectory_06.png").is_file()
+    html = (out / "report.html").read_text()
+    assert "Table 1" in html and "data:image/png;base64" in html
+    assert json.loads((out / "manifest.json").read_text())["kind"] == "evaluate"
+
+
+def test_export_and_zoo_cli(tiny_checkpoints, tmp_path, capsys):
+    assert main(["export", "--model", str(tiny_checkpoints["avo"]), "--out", str(tmp_path / "a.onnx")]) == 0
+    assert (tmp_path / "a.onnx").stat().st_size > 10_000
+    capsys.readouterr()
+    assert main(["zoo", "--json"]) == 0
+    rows = json.loads(capsys.readouterr().out)
+    assert {r["name"] for r in rows} == {"avo", "deepvo"}
+
+
+def test_shipped_weights_are_registered_and_learned_ego_motion():
+    from avo_xai.models import zoo
+
+    rows = {r["name"]: r for r in zoo.entries()}
+    for name in ("avo", "deepvo"):
+        r = rows[name]
+        assert r["installed"], f"{name} weights missing from the package"
+        assert r["arch"] == name and r["config"] == "small" and r["size_mb"] <= 10.0
+        assert r["train_seqs"] == ["00", "01", "02", "08", "09"]
+        assert len(r["sha256"]) == 64
+        assert r["metrics"]["07"]["t_rel_percent"] <= 10.0

@@ -1,0 +1,108 @@
+"""The paper's loss, window sampling, the training loop (resume, early stop, provenance)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from avo_xai.geometry import se3_exp, se3_log
+from avo_xai.models.checkpoint import load_checkpoint
+from avo_xai.models.config import CONFIGS
+from avo_xai.training.data import WindowSampler, load_sequence_data, make_batch
+from avo_xai.training.loss import PaperLoss, geodesic_residual, target_statistics
+from avo_xai.training.trainer import TrainSettings, state_path, train
+
+
+@pytest.fixture(scope="module")
+def synth_root(tmp_path_factory):
+    from avo_xai.data.synthetic import SequenceSpec, write_sequence
+
+    root = tmp_path_factory.mktemp("train-data")
+    for seq in ("00", "01"):
+        write_sequence(SequenceSpec(seq=seq, n_frames=60, height=64, width=208, seed=3), root, workers=1,
+                       progress=False)
+    return root
+
+
+def test_loss_is_the_papers_quadratic_form():
+    rng = np.random.default_rng(0)
+    xi_star = rng.normal(scale=[0.02, 0.01, 0.5, 0.002, 0.02, 0.002], size=(200, 6))
+    mean, cov = target_statistics(xi_star)
+    assert np.allclose(cov, np.cov(xi_star.T, ddof=1)) and np.allclose(mean, xi_star.mean(0))
+    T_star = torch.as_tensor(se3_exp(xi_star[:5]))
+    crit = PaperLoss(cov).double()
+    assert torch.allclose(crit(torch.as_tensor(xi_star[:5]), T_star), torch.zeros(5), atol=1e-10)
+    xi = torch.as_tensor(xi_star[:5] + rng.normal(scale=0.01, size=(5, 6)))
+    g = se3_log(se3_exp(xi) @ torch.linalg.inv(T_star))
+    expected = 0.5 * torch.einsum("bi,ij,bj->b", g, torch.as_tensor(np.linalg.inv(cov)), g)
+    assert torch.allclose(crit(xi, T_star), expected, rtol=1e-5)
+    assert torch.allclose(geodesic_residual(xi, T_star), g, atol=1e-9)
+
+
+def test_window_sampler_holds_out_validation_blocks():
+    sampler = WindowSampler([300, 200], min_len=2, max_len=6, batch_size=4, val_fraction=0.05, block=25, seed=1)
+    assert sampler.n_val_pairs == 25  # 5 % of 20 blocks = 1 block
+    val = {(s, k) for s, a, b in sampler.val_blocks for k in range(a, b)}
+    lengths = set()
+    for epoch in range(3):
+        batches = sampler.train_batches(epoch)
+        assert sum(len(b) * b[0].length for b in batches) >= sampler.n_train_pairs
+        for batch in batches:
+            assert len({w.length for w in batch}) == 1
+            lengths.add(batch[0].length)
+            for w in batch:
+                assert not any((w.seq, k) in val for k in range(w.start, w.start + w.length))
+    assert lengths == {2, 3, 4, 5, 6}  # random lengths
+    assert sampler.train_batches(0)[0] != sampler.train_batches(1)[0]  # reshuffled every epoch
+    assert all(w.seq == sampler.val_blocks[0][0] for b in sampler.val_batches() for w in b)
+
+
+def test_mirrored_window_mirrors_the_motion(synth_root):
+    data = [load_sequence_data(synth_root, "00", (32, 104), progress=False)]
+    sampler = WindowSampler([data[0].n_pairs], 3, 3, 1, 0.0, seed=0)
+    w = sampler.train_batches(0)[0]
+    pairs, T = make_batch(data, w)
+    fpairs, fT = make_batch(data, w, flip=np.array([True]))
+    assert torch.equal(fpairs, pairs.flip(-1))
+    xi, fxi = se3_log(T.double()), se3_log(fT.double())
+    assert torch.allclose(fxi, xi * torch.tensor([-1.0, 1, 1, 1, -1, -1], dtype=torch.float64), atol=1e-6)
+
+
+def test_training_writes_a_checkpoint_and_resumes(synth_root, tmp_path):
+    settings = TrainSettings(arch="avo", config=CONFIGS["tiny"], train_seqs=("00", "01"), data_root=str(synth_root),
+                             data_label="unit-test synthetic", epochs=1, batch_size=4, min_len=2, max_len=4,
+                             lr=1e-3, patience=3, seed=0, threads=1)
+    out = tmp_path / "m.pt"
+    first = train(settings, out, progress=False)
+    assert first.epochs_run == 1 and np.isfinite(first.best_val_loss)
+    ckpt = load_checkpoint(out)
+    prov = ckpt.provenance
+    assert ckpt.arch == "avo" and prov["train_seqs"] == ["00", "01"] and prov["epochs"] == 1
+    assert prov["data"] == "unit-test synthetic" and prov["settings"]["lr"] == 1e-3
+    assert ckpt.target_cov.shape == (6, 6) and np.all(np.linalg.eigvalsh(ckpt.target_cov) > 0)
+    assert state_path(out).is_file()
+    more = TrainSettings(**{**settings.__dict__, "epochs": 2})
+    with pytest.raises(Exception, match="other settings"):
+        train(more, out, resume=True, progress=False)
+    # same settings but more epochs: resume continues at epoch 2
+    state = torch.load(state_path(out), weights_only=False)
+    state["settings"]["epochs"] = 2
+    torch.save(state, state_path(out))
+    second = train(more, out, resume=True, progress=False)
+    assert [h["epoch"] for h in second.history] == [1, 2]
+    # the seed makes the run reproducible
+    again = train(settings, tmp_path / "n.pt", progress=False)
+    assert again.history[0]["val_loss"] == pytest.approx(first.history[0]["val_loss"], rel=1e-6)
+
+
+def test_train_cli_on_kitti_layout(synth_root, tmp_path, capsys):
+    from avo_xai.cli.main import main
+
+    rc = main(["train", "--model", "deepvo", "--config", "tiny", "--kitti-root", str(synth_root), "--train-seqs",
+               "00,01", "--epochs", "1", "--batch-size", "4", "--min-len", "2", "--max-len", "3", "--threads", "1",
+               "--out", str(tmp_path / "d.pt")])
+    assert rc == 0, capsys.readouterr().err
+    assert "trained deepvo/tiny" in capsys.readouterr().out
+    assert main(["train", "--model", "avo", "--config", "huge", "--out", str(tmp_path / "x.pt")]) == 1
+    assert "unknown model configuration" in capsys.readouterr().err
