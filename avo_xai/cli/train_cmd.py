@@ -20,6 +20,8 @@ from avo_xai.cli._common import kitti_root_option, parse_seqs, resolve_data
 @click.option("--min-len", type=click.IntRange(1, 1000), default=4, show_default=True,
               help="Shortest random sub-sequence (frame pairs).")
 @click.option("--max-len", type=click.IntRange(1, 1000), default=12, show_default=True)
+@click.option("--len-warmup", type=click.IntRange(0, 10000), default=0, show_default=True,
+              help="Epochs that train on windows of --min-len only before random lengths start.")
 @click.option("--lr", type=float, default=1e-4, show_default=True, help="Adam learning rate (paper: 1e-4).")
 @click.option("--lr-decay", is_flag=True, help="Cosine decay of the learning rate to 5 % over --epochs.")
 @click.option("--threads", type=click.IntRange(1, 256), default=None, help="Torch threads (default: all cores).")
@@ -32,7 +34,7 @@ from avo_xai.cli._common import kitti_root_option, parse_seqs, resolve_data
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--resume", is_flag=True, help="Continue the run whose state sits beside --out.")
 @click.option("--out", required=True, type=click.Path(dir_okay=False, path_type=Path), help="Checkpoint to write.")
-def train(arch, config_name, kitti_root, train_seqs, camera, epochs, batch_size, min_len, max_len, lr,
+def train(arch, config_name, kitti_root, train_seqs, camera, epochs, batch_size, min_len, max_len, len_warmup, lr,
           lr_decay, threads, patience, flip, input_size, eval_seqs, seed, resume, out) -> None:
     """Train a VO model (Adam, random sub-sequences, early stopping on 5 % held-out data)."""
     from avo_xai.cli.synth_cmd import parse_size
@@ -51,7 +53,7 @@ def train(arch, config_name, kitti_root, train_seqs, camera, epochs, batch_size,
     settings = TrainSettings(arch=arch, config=config, train_seqs=tuple(seqs), data_root=str(source.root),
                              data_label=source.label, camera=camera, epochs=epochs, batch_size=batch_size,
                              min_len=min_len, max_len=max_len, lr=lr, patience=patience, flip=flip, seed=seed,
-                             lr_decay=lr_decay, threads=threads)
+                             lr_decay=lr_decay, threads=threads, len_warmup=len_warmup)
     result = run_training(settings, out, resume=resume)
     click.echo(f"trained {arch}/{config.name}: {result.epochs_run} epochs in {result.seconds / 60:.1f} min, "
                f"best validation loss {result.best_val_loss:.4f} at epoch {result.best_epoch}"

@@ -89,12 +89,14 @@ class WindowSampler:
             raise DataError(f"no training window of {max_len} frames fits the data; use shorter windows "
                             "or more frames")
 
-    def train_batches(self, epoch_seed: int) -> list[list[Window]]:
-        """About one pass over the training pairs: batches of same-length windows."""
+    def train_batches(self, epoch_seed: int, max_len: int | None = None) -> list[list[Window]]:
+        """About one pass over the training pairs: batches of same-length windows (lengths drawn
+        from min_len..max_len, or a smaller ``max_len`` for this epoch)."""
         rng = np.random.default_rng(epoch_seed)
+        top = self.max_len if max_len is None else max(self.min_len, min(max_len, self.max_len))
         batches, covered = [], 0
         while covered < self.n_train_pairs:
-            length = int(rng.integers(self.min_len, self.max_len + 1))
+            length = int(rng.integers(self.min_len, top + 1))
             starts = self._starts[length]
             weights = np.array([len(p) for p in starts], float)
             seqs = rng.choice(len(starts), size=self.batch_size, p=weights / weights.sum())

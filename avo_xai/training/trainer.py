@@ -43,6 +43,7 @@ class TrainSettings:
     seed: int = 0
     threads: int | None = None
     lr_decay: bool = False  # cosine decay of the learning rate to 5 % over the epochs
+    len_warmup: int = 0  # the first epochs train on windows of min_len only (encoder first)
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -129,7 +130,8 @@ def train(settings: TrainSettings, out: str | os.PathLike, resume: bool = False,
     stopped_early = False
     for epoch in range(start_epoch, settings.epochs):
         model.train()
-        batches = sampler.train_batches(settings.seed * 100003 + epoch)
+        batches = sampler.train_batches(settings.seed * 100003 + epoch,
+                                        max_len=settings.min_len if epoch < settings.len_warmup else None)
         running = None
         bar = tqdm(batches, desc=f"{settings.arch} epoch {epoch + 1}/{settings.epochs}", unit="batch",
                    disable=not progress, leave=False)
