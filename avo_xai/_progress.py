@@ -11,7 +11,6 @@ def _pick():
         shell = get_ipython()
         if shell is not None and shell.__class__.__name__ == "ZMQInteractiveShell":
             import ipywidgets  # noqa: F401
-
             from tqdm.notebook import tqdm as bar
 
             return bar

@@ -53,8 +53,8 @@ def frames(n: int, size, seed: int = 0) -> torch.Tensor:
     """n+1 consecutive frames (1, 3, H, W) each: built-in sequence 07 if rendered, else noise."""
     try:
         from avo_xai.data.builtin import builtin_dir
-        from avo_xai.data.kitti import KittiOdometry
         from avo_xai.data.frames import to_model_input
+        from avo_xai.data.kitti import KittiOdometry
 
         seq = KittiOdometry(builtin_dir()).sequence("07")
         return torch.stack([torch.from_numpy(to_model_input(seq.load_rgb(100 + k), size)) for k in range(n + 1)])
@@ -85,7 +85,7 @@ def flops_per_step(model, size, device: str) -> float:
     state = model.zero_state(1, x)
     with FlopCounterMode(display=False) as fc:
         xi, _ = model.step(x, state)
-        torch.autograd.grad(xi[:, 2].sum(), x)
+        xi[:, 2].sum().backward()  # autograd.grad on a leaf is not supported under FlopCounterMode
     return float(fc.get_total_flops())
 
 

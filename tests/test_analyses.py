@@ -43,7 +43,7 @@ def kitti_masks(kitti_mini, tmp_path):
     folder = tmp_path / "masks"
     folder.mkdir()
     h, w = 370, 1226
-    for f in range(0, 21):
+    for f in range(21):
         m = np.full((h, w), 11, np.uint8)  # building
         m[:120] = 23  # sky
         m[220:] = 7  # road

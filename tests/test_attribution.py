@@ -25,7 +25,7 @@ from avo_xai.models.checkpoint import load_checkpoint
 @pytest.fixture(scope="module")
 def mini_stack(kitti_mini):
     seq = KittiOdometry(kitti_mini).sequence("06")
-    return FrameStack.load(seq, range(0, 12), (32, 104), progress=False)
+    return FrameStack.load(seq, range(12), (32, 104), progress=False)
 
 
 def _engine(path, **kw) -> SequenceIG:

@@ -36,7 +36,7 @@ def test_backends_give_the_same_trajectory(tiny_checkpoints, kitti_mini, tmp_pat
     ckpt = load_checkpoint(tiny_checkpoints["deepvo"])
     model = ckpt.build_model()
     seq = KittiOdometry(kitti_mini).sequence("06")
-    stack = FrameStack.load(seq, range(0, 20), ckpt.input_size, progress=False)
+    stack = FrameStack.load(seq, range(20), ckpt.input_size, progress=False)
     a = predict_sequence(model, stack, "torch", progress=False)
     b = predict_sequence(model, stack, "onnxruntime", onnx_path=export_step(model, tmp_path / "d.onnx"),
                          progress=False)

@@ -13,9 +13,21 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from avo_xai.data.poses import read_pose_file
-from avo_xai.geometry import (integrate_increments, integrate_xi, relative_poses,
-                              rotation_angle, se3_adjoint, se3_compose, se3_exp, se3_inverse,
-                              se3_log, so3_exp, so3_hat, so3_log, targets_from_poses)
+from avo_xai.geometry import (
+    integrate_increments,
+    integrate_xi,
+    relative_poses,
+    rotation_angle,
+    se3_adjoint,
+    se3_compose,
+    se3_exp,
+    se3_inverse,
+    se3_log,
+    so3_exp,
+    so3_hat,
+    so3_log,
+    targets_from_poses,
+)
 
 PI = math.pi
 PROPERTY = settings(max_examples=150, deadline=None)

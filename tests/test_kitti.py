@@ -10,7 +10,12 @@ import cv2
 import numpy as np
 import pytest
 
-from avo_xai.data.frames import load_label_image, load_rgb, parse_frame_range, to_model_input
+from avo_xai.data.frames import (
+    load_label_image,
+    load_rgb,
+    parse_frame_range,
+    to_model_input,
+)
 from avo_xai.data.kitti import (
     KITTI_ROOT_ENV,
     Calibration,
@@ -113,9 +118,9 @@ def test_sequence_ids_are_normalised(kitti_mini: Path):
 def test_frame_ranges_on_kitti_mini(seq06: KittiSequence):
     assert seq06.frames("10:20") == range(10, 20)
     assert seq06.frames("45:") == range(45, 51)
-    assert seq06.frames(":5") == range(0, 5)
+    assert seq06.frames(":5") == range(5)
     assert seq06.frames("50") == range(50, 51)
-    assert seq06.frames(None) == range(0, 51)
+    assert seq06.frames(None) == range(51)
     with pytest.raises(DataError) as err:
         seq06.frames("40:60")
     msg = str(err.value)
@@ -126,8 +131,8 @@ def test_frame_ranges_on_kitti_mini(seq06: KittiSequence):
 
 
 @pytest.mark.parametrize("text, expected", [
-    ("100:110", range(100, 110)), ("100:", range(100, 120)), (":50", range(0, 50)),
-    ("119", range(119, 120)), (" 3 : 7 ", range(3, 7)), (None, range(0, 120)),
+    ("100:110", range(100, 110)), ("100:", range(100, 120)), (":50", range(50)),
+    ("119", range(119, 120)), (" 3 : 7 ", range(3, 7)), (None, range(120)),
 ])
 def test_parse_frame_range_valid(text, expected):
     assert parse_frame_range(text, 120, "sequence 07") == expected

@@ -10,8 +10,14 @@ import numpy as np
 import pytest
 
 from avo_xai.data.labels import CITYSCAPES_LABELS, LabelSet
-from avo_xai.data.masks import (MaskFolder, area_shares, class_masks, compact_frames, read_mask,
-                                resize_nearest)
+from avo_xai.data.masks import (
+    MaskFolder,
+    area_shares,
+    class_masks,
+    compact_frames,
+    read_mask,
+    resize_nearest,
+)
 from avo_xai.errors import DataError
 
 # Cityscapes facts (from the cityscapesScripts table), written out independently of the code.

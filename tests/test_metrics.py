@@ -17,8 +17,14 @@ import pytest
 
 from avo_xai.data.poses import read_pose_file, write_pose_file
 from avo_xai.errors import DataError
-from avo_xai.evaluation import (KITTI_LENGTHS, align_trajectory, evaluate_odometry,
-                                evaluate_pose_files, segment_errors, umeyama)
+from avo_xai.evaluation import (
+    KITTI_LENGTHS,
+    align_trajectory,
+    evaluate_odometry,
+    evaluate_pose_files,
+    segment_errors,
+    umeyama,
+)
 
 DEG = 180.0 / math.pi
 

@@ -32,7 +32,7 @@ def test_loss_is_the_papers_quadratic_form():
     assert np.allclose(cov, np.cov(xi_star.T, ddof=1)) and np.allclose(mean, xi_star.mean(0))
     T_star = torch.as_tensor(se3_exp(xi_star[:5]))
     crit = PaperLoss(cov).double()
-    assert torch.allclose(crit(torch.as_tensor(xi_star[:5]), T_star), torch.zeros(5), atol=1e-10)
+    assert torch.allclose(crit(torch.as_tensor(xi_star[:5]), T_star), torch.zeros(5, dtype=torch.float64), atol=1e-10)
     xi = torch.as_tensor(xi_star[:5] + rng.normal(scale=0.01, size=(5, 6)))
     g = se3_log(se3_exp(xi) @ torch.linalg.inv(T_star))
     expected = 0.5 * torch.einsum("bi,ij,bj->b", g, torch.as_tensor(np.linalg.inv(cov)), g)

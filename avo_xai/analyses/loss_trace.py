@@ -72,7 +72,7 @@ def run_loss_trace(models: dict[str, tuple[VONet, Checkpoint]], sequence: KittiS
     for name, (model, ckpt) in models.items():
         size = tuple(ckpt.input_size)
         if size not in stacks:
-            stacks[size] = FrameStack.load(sequence, range(0, frames.stop), size, progress)
+            stacks[size] = FrameStack.load(sequence, range(frames.stop), size, progress)
         pred = predict_sequence(model, stacks[size], backend=backend, onnx_path=(onnx_paths or {}).get(name),
                                 progress=progress)
         idx = np.array([t for t in frames]) - 1  # xi[k] joins frames k and k+1

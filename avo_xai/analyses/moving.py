@@ -44,7 +44,7 @@ def moving_summary(table: pd.DataFrame) -> pd.DataFrame:
         seen = g[g["moving_area"] > 0]
         share = float(seen["moving_share"].mean()) if len(seen) else np.nan
         area = float(seen["moving_area"].mean()) if len(seen) else np.nan
-        rows.append({"model": model, "frames": int(len(g)), "frames_with_moving_objects": int(len(seen)),
+        rows.append({"model": model, "frames": len(g), "frames_with_moving_objects": len(seen),
                      "mean_share": share, "mean_area": area,
                      "share_to_area_ratio": share / area if len(seen) and area > 0 else np.nan})
     return pd.DataFrame(rows)

@@ -77,7 +77,7 @@ def run_saliency(models: dict[str, tuple[VONet, Checkpoint]], sequence: KittiSeq
         t0 = time.perf_counter()
         size = tuple(ckpt.input_size)
         if size not in stacks:
-            stacks[size] = FrameStack.load(sequence, range(0, frames.stop), size, progress)
+            stacks[size] = FrameStack.load(sequence, range(frames.stop), size, progress)
         engine = SequenceIG(model, ckpt, settings, name=name)
         context = compute_context(engine.model, stacks[size])
         results[name] = engine.explain(stacks[size], frames, context=context, T_star=T_star, cache=cache,

@@ -6,7 +6,13 @@ from pathlib import Path
 
 import click
 
-from avo_xai.cli._common import kitti_root_option, models_option, parse_seqs, resolve_data, split_list
+from avo_xai.cli._common import (
+    kitti_root_option,
+    models_option,
+    parse_seqs,
+    resolve_data,
+    split_list,
+)
 from avo_xai.cli.saliency_cmd import ig_options
 
 

@@ -6,7 +6,13 @@ from pathlib import Path
 
 import click
 
-from avo_xai.cli._common import kitti_root_option, models_option, parse_seqs, resolve_data, split_list
+from avo_xai.cli._common import (
+    kitti_root_option,
+    models_option,
+    parse_seqs,
+    resolve_data,
+    split_list,
+)
 
 
 def ig_options(fn):
@@ -44,8 +50,13 @@ def saliency(seq, frame_range, models, kitti_root, camera, target, baseline, ste
     """Which pixels of both input frames drive each model's pose estimate."""
     from avo_xai.analyses.saliency import run_saliency, write_saliency
     from avo_xai.attribution.cache import AttributionCache
-    from avo_xai.cli._analysis import builtin_segmentation, echo_moving_share, load_models, open_sequence
     from avo_xai.attribution.engine import IGSettings
+    from avo_xai.cli._analysis import (
+        builtin_segmentation,
+        echo_moving_share,
+        load_models,
+        open_sequence,
+    )
 
     (seq_id,) = parse_seqs(seq)[:1]
     source = resolve_data(kitti_root, [seq_id])

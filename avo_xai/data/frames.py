@@ -32,7 +32,7 @@ def parse_frame_range(text: str | None, n_frames: int, source: str,
     if n_frames <= 0:
         raise DataError(f"{source} has no frames ({on_disk}); add frame images first")
     if text is None:
-        return range(0, n_frames)
+        return range(n_frames)
     match = _RANGE_RE.match(str(text))
     if match is None or (match.group(2) is None and not match.group(1)):
         raise DataError(f"frames {text!r} for {source} is not START:END, START:, :END or a single "

@@ -91,7 +91,7 @@ class Calibration:
         """The (3, 4) projection of ``"image_k"`` (also accepts ``k`` or ``"Pk"``)."""
         return self.P[self._key(camera)].copy()
 
-    def K(self, camera: int | str) -> np.ndarray:  # noqa: N802 (the usual name)
+    def K(self, camera: int | str) -> np.ndarray:
         """The 3x3 intrinsics of ``"image_k"``: ``P_k[:, :3]`` (KITTI's P are rectified)."""
         return self.P[self._key(camera)][:, :3].copy()
 

@@ -26,9 +26,9 @@ from __future__ import annotations
 import colorsys
 import json
 import os
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterable
 
 from avo_xai.errors import DataError
 

@@ -19,7 +19,8 @@ from the symmetric part and takes its sign from the skew part.
 from __future__ import annotations
 
 import functools
-from typing import Any, Callable, TypeVar
+from collections.abc import Callable
+from typing import Any, TypeVar
 
 import numpy as np
 import torch
@@ -303,6 +304,13 @@ def se3_adjoint(pose: ArrayT) -> ArrayT:
 
 
 __all__ = [
-    "so3_hat", "so3_exp", "so3_log", "rotation_angle",
-    "se3_exp", "se3_log", "se3_inverse", "se3_compose", "se3_adjoint",
+    "rotation_angle",
+    "se3_adjoint",
+    "se3_compose",
+    "se3_exp",
+    "se3_inverse",
+    "se3_log",
+    "so3_exp",
+    "so3_hat",
+    "so3_log",
 ]

@@ -10,8 +10,15 @@ from __future__ import annotations
 
 import torch
 
-from avo_xai.geometry.se3 import (ArrayT, _check_shape, array_api, se3_compose, se3_exp,
-                                  se3_inverse, se3_log)
+from avo_xai.geometry.se3 import (
+    ArrayT,
+    _check_shape,
+    array_api,
+    se3_compose,
+    se3_exp,
+    se3_inverse,
+    se3_log,
+)
 
 
 def _check_sequence(x: torch.Tensor, tail: tuple[int, ...], name: str) -> None:
@@ -60,4 +67,4 @@ def integrate_xi(xi: ArrayT, start: ArrayT | None = None) -> ArrayT:
     return integrate_increments(se3_exp(xi), start)
 
 
-__all__ = ["relative_poses", "integrate_increments", "targets_from_poses", "integrate_xi"]
+__all__ = ["integrate_increments", "integrate_xi", "relative_poses", "targets_from_poses"]

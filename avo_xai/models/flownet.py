@@ -43,7 +43,7 @@ def flownets_encoder_state(source: str | os.PathLike | dict, model: VONet) -> di
     if not isinstance(state, dict):
         raise CheckpointError(f"{where} holds no state dict; expected FlowNetPytorch's "
                               "{'arch': ..., 'state_dict': {...}} layout")
-    state = {k[len("module."):] if k.startswith("module.") else k: v for k, v in state.items()}
+    state = {k.removeprefix("module."): v for k, v in state.items()}
     expected = model.encoder.state_dict()
     missing = sorted(k for k in expected if k not in state)
     unexpected = sorted(k for k in state if k not in expected and not k.startswith(DECODER_PREFIXES))

@@ -11,7 +11,14 @@ import cv2
 import pandas as pd
 
 from avo_xai.data.poses import read_pose_file
-from avo_xai.report.html import Figure, Section, figure_to_png, key_values, png_data_uri, table
+from avo_xai.report.html import (
+    Figure,
+    Section,
+    figure_to_png,
+    key_values,
+    png_data_uri,
+    table,
+)
 from avo_xai.results import read_manifest
 from avo_xai.viz.plots import image_sheet, loss_figure, timeline_figure
 from avo_xai.viz.trajectories import plot_trajectories

@@ -12,13 +12,18 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from avo_xai._progress import tqdm
 from avo_xai._fs import atomic_file
+from avo_xai._progress import tqdm
 from avo_xai.errors import AvoXaiError, NumericalError
 from avo_xai.models.checkpoint import save_checkpoint
 from avo_xai.models.config import ModelConfig
 from avo_xai.models.vonet import VONet
-from avo_xai.training.data import SequenceData, WindowSampler, load_sequence_data, make_batch
+from avo_xai.training.data import (
+    SequenceData,
+    WindowSampler,
+    load_sequence_data,
+    make_batch,
+)
 from avo_xai.training.loss import PaperLoss, target_statistics
 
 
@@ -146,7 +151,8 @@ def train(settings: TrainSettings, out: str | os.PathLike, resume: bool = False,
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
-            running = float(loss) if running is None else 0.95 * running + 0.05 * float(loss)
+            value = loss.item()
+            running = value if running is None else 0.95 * running + 0.05 * value
             bar.set_postfix(loss=f"{running:.3f}")
         bar.close()
         if sched is not None:

@@ -11,4 +11,4 @@ the ground truth that KITTI cannot give. Deterministic: the same spec gives iden
 from avo_xai.data.synthetic.sequence import SequenceSpec, SyntheticSequence
 from avo_xai.data.synthetic.writer import SequenceSummary, read_summary, write_sequence
 
-__all__ = ["SequenceSpec", "SyntheticSequence", "SequenceSummary", "write_sequence", "read_summary"]
+__all__ = ["SequenceSpec", "SequenceSummary", "SyntheticSequence", "read_summary", "write_sequence"]

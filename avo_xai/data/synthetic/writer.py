@@ -69,8 +69,7 @@ def _render_chunk(spec: SequenceSpec, frames: list[int], out_dir: str) -> list[f
 
 def _write_calib(path: Path, rows: dict[str, np.ndarray]) -> None:
     with open(path, "w", encoding="utf-8") as fh:
-        for name, m in rows.items():
-            fh.write(f"{name}: " + " ".join(f"{v:.12e}" for v in m.ravel()) + "\n")
+        fh.writelines(f"{name}: " + " ".join(f"{v:.12e}" for v in m.ravel()) + "\n" for name, m in rows.items())
 
 
 def write_sequence(spec: SequenceSpec, root: str | os.PathLike, workers: int | None = None,
