@@ -91,6 +91,17 @@ def test_training_writes_a_checkpoint_and_resumes(synth_root, tmp_path):
     torch.save(state, state_path(out))
     second = train(more, out, resume=True, progress=False)
     assert [h["epoch"] for h in second.history] == [1, 2]
+    # resumed seconds continue the first run's clock
+    assert second.history[1]["seconds"] >= second.history[0]["seconds"]
+    # fine-tuning starts from the checkpoint's weights and records where they came from
+    tuned = TrainSettings(**{**settings.__dict__, "init": str(out), "lr": 1e-5})
+    ft = train(tuned, tmp_path / "ft.pt", progress=False)
+    assert ft.history[0]["val_loss"] < first.history[0]["val_loss"] * 1.5
+    init = load_checkpoint(tmp_path / "ft.pt").provenance["init"]
+    assert init["sha256"] == load_checkpoint(out).sha256 and init["epochs"] == 2
+    wrong = TrainSettings(**{**settings.__dict__, "arch": "deepvo", "init": str(out)})
+    with pytest.raises(Exception, match="avo"):
+        train(wrong, tmp_path / "w.pt", progress=False)
     # the seed makes the run reproducible
     again = train(settings, tmp_path / "n.pt", progress=False)
     assert again.history[0]["val_loss"] == pytest.approx(first.history[0]["val_loss"], rel=1e-6)

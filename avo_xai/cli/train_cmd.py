@@ -32,10 +32,12 @@ from avo_xai.cli._common import kitti_root_option, parse_seqs, resolve_data
 @click.option("--input-size", default=None, help="HEIGHTxWIDTH fed to the network (default: the config's).")
 @click.option("--eval-seqs", default=None, help="After training, evaluate on these sequences and record the metrics.")
 @click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--init", "init", default=None, type=click.Path(exists=True, dir_okay=False),
+              help="Fine-tune: start from this checkpoint (same architecture and configuration).")
 @click.option("--resume", is_flag=True, help="Continue the run whose state sits beside --out.")
 @click.option("--out", required=True, type=click.Path(dir_okay=False, path_type=Path), help="Checkpoint to write.")
 def train(arch, config_name, kitti_root, train_seqs, camera, epochs, batch_size, min_len, max_len, len_warmup, lr,
-          lr_decay, threads, patience, flip, input_size, eval_seqs, seed, resume, out) -> None:
+          lr_decay, threads, patience, flip, input_size, eval_seqs, seed, init, resume, out) -> None:
     """Train a VO model (Adam, random sub-sequences, early stopping on 5 % held-out data)."""
     from avo_xai.cli.synth_cmd import parse_size
     from avo_xai.errors import AvoXaiError
@@ -53,7 +55,8 @@ def train(arch, config_name, kitti_root, train_seqs, camera, epochs, batch_size,
     settings = TrainSettings(arch=arch, config=config, train_seqs=tuple(seqs), data_root=str(source.root),
                              data_label=source.label, camera=camera, epochs=epochs, batch_size=batch_size,
                              min_len=min_len, max_len=max_len, lr=lr, patience=patience, flip=flip, seed=seed,
-                             lr_decay=lr_decay, threads=threads, len_warmup=len_warmup)
+                             lr_decay=lr_decay, threads=threads, len_warmup=len_warmup,
+                             init=str(init) if init else None)
     result = run_training(settings, out, resume=resume)
     click.echo(f"trained {arch}/{config.name}: {result.epochs_run} epochs in {result.seconds / 60:.1f} min, "
                f"best validation loss {result.best_val_loss:.4f} at epoch {result.best_epoch}"

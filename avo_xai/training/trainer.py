@@ -49,6 +49,7 @@ class TrainSettings:
     threads: int | None = None
     lr_decay: bool = False  # cosine decay of the learning rate to 5 % over the epochs
     len_warmup: int = 0  # the first epochs train on windows of min_len only (encoder first)
+    init: str | None = None  # fine-tune: start from this checkpoint's weights
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -103,6 +104,17 @@ def train(settings: TrainSettings, out: str | os.PathLike, resume: bool = False,
     mean, cov = target_statistics(train_targets)
     model = VONet(settings.arch, settings.config)
     model.set_target_statistics(torch.as_tensor(mean), torch.as_tensor(np.sqrt(np.diag(cov))))
+    init_info = None
+    if settings.init and not resume:
+        from avo_xai.models.checkpoint import load_checkpoint, load_into
+
+        init_ckpt = load_checkpoint(settings.init)
+        load_into(model, init_ckpt)  # another architecture or configuration is an error
+        model.set_target_statistics(torch.as_tensor(mean), torch.as_tensor(np.sqrt(np.diag(cov))))
+        prov = init_ckpt.provenance
+        init_info = {"path": str(settings.init), "sha256": init_ckpt.sha256, "epochs": prov.get("epochs"),
+                     "training_seconds": prov.get("training_seconds"), "settings": prov.get("settings"),
+                     "init": prov.get("init")}
     model.to(memory_format=torch.channels_last)  # about 1.5x faster convolutions on CPUs
     criterion = PaperLoss(cov)
     opt = torch.optim.Adam(model.parameters(), lr=settings.lr)
@@ -123,13 +135,15 @@ def train(settings: TrainSettings, out: str | os.PathLike, resume: bool = False,
             sched.load_state_dict(state["scheduler"])
         start_epoch, best, best_epoch = state["epoch"], state["best"], state["best_epoch"]
         since_best, history = state["since_best"], state["history"]
+        if history:  # seconds count the whole run, across interruptions
+            t_start -= history[-1]["seconds"]
         torch.set_rng_state(state["torch_rng"])
     elif spath.exists() or out.exists():
         pass  # a fresh run overwrites; --resume continues instead
     provenance = {
         "data": settings.data_label, "data_root": settings.data_root, "train_seqs": list(settings.train_seqs),
         "n_train_pairs": sampler.n_train_pairs, "n_val_pairs": sampler.n_val_pairs,
-        "settings": settings.to_dict(),
+        "settings": settings.to_dict(), "init": init_info,
     }
     flip_rng = np.random.default_rng(settings.seed + 7)
     stopped_early = False
