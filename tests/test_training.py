@@ -99,6 +99,9 @@ def test_training_writes_a_checkpoint_and_resumes(synth_root, tmp_path):
     assert ft.history[0]["val_loss"] < first.history[0]["val_loss"] * 1.5
     init = load_checkpoint(tmp_path / "ft.pt").provenance["init"]
     assert init["sha256"] == load_checkpoint(out).sha256 and init["epochs"] == 2
+    other_split = TrainSettings(**{**tuned.__dict__, "seed": 5, "epochs": 1})
+    with pytest.warns(UserWarning, match="another validation split"):
+        train(other_split, tmp_path / "ft5.pt", progress=False)
     wrong = TrainSettings(**{**settings.__dict__, "arch": "deepvo", "init": str(out)})
     with pytest.raises(Exception, match="avo"):
         train(wrong, tmp_path / "w.pt", progress=False)

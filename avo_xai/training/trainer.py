@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import os
 import time
+import warnings
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -112,6 +113,12 @@ def train(settings: TrainSettings, out: str | os.PathLike, resume: bool = False,
         load_into(model, init_ckpt)  # another architecture or configuration is an error
         model.set_target_statistics(torch.as_tensor(mean), torch.as_tensor(np.sqrt(np.diag(cov))))
         prov = init_ckpt.provenance
+        before = prov.get("settings") or {}
+        split = ("seed", "val_fraction", "train_seqs", "data_root")
+        if any(before.get(k) != settings.to_dict()[k] for k in split):
+            warnings.warn(f"{settings.init} was trained with another validation split (seed, "
+                          "val_fraction, train_seqs or data differ): the validation loss of this run "
+                          "includes frames that model trained on", stacklevel=2)
         init_info = {"path": str(settings.init), "sha256": init_ckpt.sha256, "epochs": prov.get("epochs"),
                      "training_seconds": prov.get("training_seconds"), "settings": prov.get("settings"),
                      "init": prov.get("init")}
