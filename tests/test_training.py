@@ -69,6 +69,28 @@ def test_mirrored_window_mirrors_the_motion(synth_root):
     assert torch.allclose(fxi, xi * torch.tensor([-1.0, 1, 1, 1, -1, -1], dtype=torch.float64), atol=1e-6)
 
 
+def test_skipping_windows_take_every_other_frame_and_compose_the_motion(synth_root):
+    from avo_xai.data.kitti import KittiOdometry
+
+    data = [load_sequence_data(synth_root, "00", (32, 104), progress=False)]
+    sampler = WindowSampler([data[0].n_pairs], 3, 3, 2, 0.0, seed=0, skip=1.0)
+    w = sampler.train_batches(0)[0][0]
+    assert (w.stride, w.span) == (2, 6)
+    pairs, T = make_batch(data, [w])
+    frames = data[0].frames.float() / 255 - 0.5
+    for k in range(3):
+        assert torch.equal(pairs[0, k, :3], frames[w.start + 2 * k])
+        assert torch.equal(pairs[0, k, 3:], frames[w.start + 2 * k + 2])
+    poses = KittiOdometry(synth_root).sequence("00").poses
+    for k in range(3):
+        a = w.start + 2 * k
+        expected = np.linalg.inv(poses[a]) @ poses[a + 2]
+        assert np.allclose(T[0, k].double().numpy(), expected, atol=1e-5)
+    # without skip every window is consecutive
+    plain = WindowSampler([data[0].n_pairs], 3, 3, 2, 0.0, seed=0)
+    assert {win.stride for b in plain.train_batches(0) for win in b} == {1}
+
+
 def test_training_writes_a_checkpoint_and_resumes(synth_root, tmp_path):
     settings = TrainSettings(arch="avo", config=CONFIGS["tiny"], train_seqs=("00", "01"), data_root=str(synth_root),
                              data_label="unit-test synthetic", epochs=1, batch_size=4, min_len=2, max_len=4,

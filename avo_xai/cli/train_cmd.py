@@ -29,6 +29,8 @@ from avo_xai.cli._common import kitti_root_option, parse_seqs, resolve_data
               help="Early stopping: epochs without a better validation loss.")
 @click.option("--flip", type=click.FloatRange(0, 1), default=0.0, show_default=True,
               help="Probability of mirroring a training window (the paper uses none).")
+@click.option("--skip", type=click.FloatRange(0, 1), default=0.0, show_default=True,
+              help="Share of training batches whose windows take every other frame (twice the motion).")
 @click.option("--input-size", default=None, help="HEIGHTxWIDTH fed to the network (default: the config's).")
 @click.option("--eval-seqs", default=None, help="After training, evaluate on these sequences and record the metrics.")
 @click.option("--seed", type=int, default=0, show_default=True)
@@ -37,7 +39,7 @@ from avo_xai.cli._common import kitti_root_option, parse_seqs, resolve_data
 @click.option("--resume", is_flag=True, help="Continue the run whose state sits beside --out.")
 @click.option("--out", required=True, type=click.Path(dir_okay=False, path_type=Path), help="Checkpoint to write.")
 def train(arch, config_name, kitti_root, train_seqs, camera, epochs, batch_size, min_len, max_len, len_warmup, lr,
-          lr_decay, threads, patience, flip, input_size, eval_seqs, seed, init, resume, out) -> None:
+          lr_decay, threads, patience, flip, input_size, eval_seqs, seed, init, skip, resume, out) -> None:
     """Train a VO model (Adam, random sub-sequences, early stopping on 5 % held-out data)."""
     from avo_xai.cli.synth_cmd import parse_size
     from avo_xai.errors import AvoXaiError
@@ -56,7 +58,7 @@ def train(arch, config_name, kitti_root, train_seqs, camera, epochs, batch_size,
                              data_label=source.label, camera=camera, epochs=epochs, batch_size=batch_size,
                              min_len=min_len, max_len=max_len, lr=lr, patience=patience, flip=flip, seed=seed,
                              lr_decay=lr_decay, threads=threads, len_warmup=len_warmup,
-                             init=str(init) if init else None)
+                             init=str(init) if init else None, skip=skip)
     result = run_training(settings, out, resume=resume)
     click.echo(f"trained {arch}/{config.name}: {result.epochs_run} epochs in {result.seconds / 60:.1f} min, "
                f"best validation loss {result.best_val_loss:.4f} at epoch {result.best_epoch}"

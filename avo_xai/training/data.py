@@ -52,7 +52,13 @@ def load_sequence_data(root: Path, seq: str, size: tuple[int, int], camera: str 
 class Window:
     seq: int  # index into the list of sequences
     start: int  # first pair (pair k joins frames k and k+1)
-    length: int
+    length: int  # steps of the window
+    stride: int = 1  # frames per step: 2 skips every other frame (the motion of a faster drive)
+
+    @property
+    def span(self) -> int:
+        """Consecutive pairs the window covers."""
+        return self.length * self.stride
 
 
 class WindowSampler:
@@ -63,9 +69,10 @@ class WindowSampler:
     """
 
     def __init__(self, pair_counts: list[int], min_len: int, max_len: int, batch_size: int,
-                 val_fraction: float = 0.05, block: int = 25, seed: int = 0) -> None:
+                 val_fraction: float = 0.05, block: int = 25, seed: int = 0, skip: float = 0.0) -> None:
         if not 1 <= min_len <= max_len:
             raise ValueError("need 1 <= min_len <= max_len")
+        self.skip = skip  # share of training batches whose windows take every other frame
         self.min_len, self.max_len, self.batch_size = min_len, max_len, batch_size
         rng = np.random.default_rng(seed)
         blocks = [(s, a, min(a + block, n)) for s, n in enumerate(pair_counts) for a in range(0, n, block)]
@@ -77,16 +84,17 @@ class WindowSampler:
             self.train_mask[s][a:b] = False
         self.n_train_pairs = int(sum(m.sum() for m in self.train_mask))
         self.n_val_pairs = int(sum(b - a for _, a, b in self.val_blocks))
-        # starts[L][s]: pair indices where a window of length L fits inside training pairs
+        # starts[S][s]: pair indices where S consecutive pairs fit inside training pairs
         self._starts = {}
-        for length in range(min_len, max_len + 1):
+        spans = set(range(min_len, max_len + 1)) | ({2 * k for k in range(min_len, max_len + 1)} if skip else set())
+        for span in sorted(spans):
             per = []
             for m in self.train_mask:
-                ok = np.convolve(m.astype(int), np.ones(length, int), mode="valid") == length
+                ok = np.convolve(m.astype(int), np.ones(span, int), mode="valid") == span
                 per.append(np.flatnonzero(ok))
-            self._starts[length] = per
-        if not any(len(p) for p in self._starts[max_len]):
-            raise DataError(f"no training window of {max_len} frames fits the data; use shorter windows "
+            self._starts[span] = per
+        if not any(len(p) for p in self._starts[max(spans)]):
+            raise DataError(f"no training window of {max(spans)} frames fits the data; use shorter windows "
                             "or more frames")
 
     def train_batches(self, epoch_seed: int, max_len: int | None = None) -> list[list[Window]]:
@@ -97,10 +105,11 @@ class WindowSampler:
         batches, covered = [], 0
         while covered < self.n_train_pairs:
             length = int(rng.integers(self.min_len, top + 1))
-            starts = self._starts[length]
+            stride = 2 if self.skip and rng.random() < self.skip else 1
+            starts = self._starts[length * stride]
             weights = np.array([len(p) for p in starts], float)
             seqs = rng.choice(len(starts), size=self.batch_size, p=weights / weights.sum())
-            batch = [Window(int(s), int(rng.choice(starts[s])), length) for s in seqs]
+            batch = [Window(int(s), int(rng.choice(starts[s])), length, stride) for s in seqs]
             batches.append(batch)
             covered += length * self.batch_size
         return batches
@@ -123,9 +132,12 @@ def make_batch(data: list[SequenceData], windows: list[Window], flip: np.ndarray
     pairs, targets = [], []
     for k, w in enumerate(windows):
         d = data[w.seq]
-        f = d.frames[w.start:w.start + w.length + 1].float().div_(255.0).sub_(0.5)
+        f = d.frames[w.start:w.start + w.span + 1:w.stride].float().div_(255.0).sub_(0.5)
         p = torch.cat([f[:-1], f[1:]], dim=1)
-        T = d.T_star[w.start:w.start + w.length]
+        T = d.T_star[w.start:w.start + w.span]
+        if w.stride > 1:  # inv(P_k) P_{k+s} = T*_k ... T*_{k+s-1}
+            T = T.reshape(w.length, w.stride, 4, 4)
+            T = torch.stack([torch.linalg.multi_dot(list(step)) for step in T])
         if flip is not None and flip[k]:
             p = p.flip(-1)
             T = _MIRROR @ T @ _MIRROR

@@ -51,6 +51,7 @@ class TrainSettings:
     lr_decay: bool = False  # cosine decay of the learning rate to 5 % over the epochs
     len_warmup: int = 0  # the first epochs train on windows of min_len only (encoder first)
     init: str | None = None  # fine-tune: start from this checkpoint's weights
+    skip: float = 0.0  # share of batches that take every other frame (faster motion, more variety)
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -100,7 +101,7 @@ def train(settings: TrainSettings, out: str | os.PathLike, resume: bool = False,
     data = [load_sequence_data(Path(settings.data_root), s, size, settings.camera, progress)
             for s in settings.train_seqs]
     sampler = WindowSampler([d.n_pairs for d in data], settings.min_len, settings.max_len,
-                            settings.batch_size, settings.val_fraction, seed=settings.seed)
+                            settings.batch_size, settings.val_fraction, seed=settings.seed, skip=settings.skip)
     train_targets = np.concatenate([d.xi_star[m] for d, m in zip(data, sampler.train_mask)])
     mean, cov = target_statistics(train_targets)
     model = VONet(settings.arch, settings.config)
