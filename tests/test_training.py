@@ -121,6 +121,10 @@ def test_training_writes_a_checkpoint_and_resumes(synth_root, tmp_path):
     assert ft.history[0]["val_loss"] < first.history[0]["val_loss"] * 1.5
     init = load_checkpoint(tmp_path / "ft.pt").provenance["init"]
     assert init["sha256"] == load_checkpoint(out).sha256 and init["epochs"] == 2
+    from avo_xai.models.zoo import training_stages
+
+    stages = training_stages(load_checkpoint(tmp_path / "ft.pt").provenance)
+    assert [st["epochs"] for st in stages] == [2, 1] and stages[1]["settings"]["init"] == str(out)
     other_split = TrainSettings(**{**tuned.__dict__, "seed": 5, "epochs": 1})
     with pytest.warns(UserWarning, match="another validation split"):
         train(other_split, tmp_path / "ft5.pt", progress=False)

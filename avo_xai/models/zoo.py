@@ -42,6 +42,16 @@ def display_name(spec: str, ckpt: Checkpoint) -> str:
     return spec if spec in ZOO else f"{ckpt.arch}:{Path(spec).stem}"
 
 
+def training_stages(provenance: dict) -> list[dict]:
+    """The runs that made a checkpoint, first to last (a fine-tune records its start in ``init``)."""
+    stages, node = [], provenance
+    while node:
+        stages.append({"epochs": node.get("epochs"), "seconds": node.get("training_seconds") or 0.0,
+                       "settings": node.get("settings")})
+        node = node.get("init")
+    return stages[::-1]
+
+
 def entries() -> list[dict]:
     """One row per shipped model: name, architecture, configuration, data, metrics, sha256."""
     rows = []
@@ -57,8 +67,9 @@ def entries() -> list[dict]:
             "input_size": "x".join(map(str, ckpt.input_size)),
             "parameters": sum(p.numel() for p in ckpt.build_model().parameters()),
             "training_data": prov.get("data"), "train_seqs": prov.get("train_seqs"),
-            "epochs": prov.get("epochs"), "val_loss": prov.get("val_loss"),
-            "training_minutes": round(prov.get("training_seconds", 0) / 60.0, 1),
+            "epochs": "+".join(str(st["epochs"]) for st in training_stages(prov)),
+            "val_loss": prov.get("val_loss"),
+            "training_minutes": round(sum(st["seconds"] for st in training_stages(prov)) / 60.0, 1),
             "metrics": prov.get("metrics", {}), "sha256": ckpt.sha256,
             "size_mb": round(path.stat().st_size / 1e6, 2),
         })
