@@ -6,7 +6,7 @@ the fp32 compute bound, measured side by side in one run.
 - naive: captum IntegratedGradients on the model as it comes (weights requiring grad,
   internal_batch_size=1, fp32 eager, contiguous layout);
 - engine: avo_xai.attribution.SequenceIG (frozen weights, channels_last, memory-bounded internal
-  batch, torch.compile of the encoder for large models);
+  batch of a few steps; torch.compile stays off: no faster here, 85 s to compile);
 - bound: FLOPs of one forward pass plus input gradient (torch's FlopCounterMode) x steps,
   divided by the measured float32 matmul rate.
 Also: relative L2 difference engine vs naive, peak memory of each (separate processes), and the
@@ -110,7 +110,9 @@ def child(args) -> None:
     prev, cur = f[0:1].to(args.device), f[1:2].to(args.device)
     state = model.zero_state(1, prev)
     if args.child == "naive":
-        secs, attr = run_naive(model, prev, cur, state, args.steps)
+        # the best of --repeats runs: this machine's timings vary by tens of percent run to run
+        runs = [run_naive(model, prev, cur, state, args.steps) for _ in range(args.repeats)]
+        secs, attr = min(r[0] for r in runs), runs[0][1]
     else:
         from avo_xai.attribution.engine import IGSettings, SequenceIG
 
@@ -118,9 +120,12 @@ def child(args) -> None:
         t = time.perf_counter()
         eng.attribute_frame(prev, cur, state, 1)  # warm-up (compile)
         warm = time.perf_counter() - t
-        t = time.perf_counter()
-        fa = eng.attribute_frame(prev, cur, state, 1)
-        secs = time.perf_counter() - t
+        times = []
+        for _ in range(args.repeats):
+            t = time.perf_counter()
+            fa = eng.attribute_frame(prev, cur, state, 1)
+            times.append(time.perf_counter() - t)
+        secs = min(times)
         attr = torch.cat([torch.from_numpy(fa.prev), torch.from_numpy(fa.cur)])[None]
         np.save(args.out + ".warm.npy", np.array([warm, eng.auto_batch, float(eng.compiled)]))
     np.save(args.out, attr.detach().cpu().numpy())
@@ -145,9 +150,12 @@ def linearity(args) -> dict:
     eng.explain(stack, range(1, 2), progress=False)  # warm-up
     out = {}
     for n in (args.frames, 2 * args.frames):
-        t = time.perf_counter()
-        eng.explain(stack, range(1, 1 + n), progress=False)
-        out[n] = time.perf_counter() - t
+        times = []
+        for _ in range(args.repeats):
+            t = time.perf_counter()
+            eng.explain(stack, range(1, 1 + n), progress=False)
+            times.append(time.perf_counter() - t)
+        out[n] = min(times)
     del KittiSequence
     return out
 
@@ -159,6 +167,7 @@ def main() -> None:
     ap.add_argument("--size", default="192x640")
     ap.add_argument("--steps", type=int, default=50)
     ap.add_argument("--frames", type=int, default=2, help="N of the linearity check (N and 2N frames)")
+    ap.add_argument("--repeats", type=int, default=2, help="timed runs of each measurement (the best counts)")
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--threads", type=int, default=os.cpu_count())
     ap.add_argument("--json", default="benchmarks/results/ig_bench.json")
@@ -176,7 +185,8 @@ def main() -> None:
     for method in ("naive", "engine"):
         out = str(tmp / f"_ig_{method}.npy")
         cmd = [sys.executable, __file__, "--child", method, "--out", out, "--config", args.config, "--arch", args.arch,
-               "--size", args.size, "--steps", str(args.steps), "--device", args.device, "--threads", str(args.threads)]
+               "--size", args.size, "--steps", str(args.steps), "--device", args.device, "--threads", str(args.threads),
+               "--repeats", str(args.repeats)]
         subprocess.run(cmd, check=True)
         results[method] = json.loads(Path(out + ".json").read_text())
         results[method]["attr"] = np.load(out)

@@ -29,6 +29,10 @@ from avo_xai.models.checkpoint import Checkpoint
 from avo_xai.models.vonet import VONet
 
 MEMORY_BUDGET_BYTES = 1.25 * 2**30  # activations of one internal batch
+# On CPUs a few IG steps a batch beat larger ones (the activations of bigger batches fall out
+# of cache; measured with benchmarks/ig_bench.py for the paper model at 192x640: 5 steps a batch
+# about 275 ms a step, 20 steps about 350-390 ms).
+CPU_MAX_BATCH = 5
 
 
 @dataclass(frozen=True)
@@ -40,7 +44,8 @@ class IGSettings:
     tolerance: float | None = None  # raise steps (doubling) until completeness <= tolerance
     max_steps: int = 400
     warn_above: float = 0.05  # completeness warning threshold
-    compile: bool | None = None  # None: compile the encoder for large models only
+    compile: bool = False  # torch.compile of the encoder: no faster than eager channels_last on
+    # CPUs in our measurements, with a cold compile of about 85 s for the paper model
     seed: int = 0
 
     def to_dict(self) -> dict:
@@ -85,14 +90,15 @@ class SequenceIG:
             p.requires_grad_(False)  # input gradients only: half the backward cost
         self.model.to(memory_format=torch.channels_last)
         self.target = make_target(settings.target, checkpoint.target_cov)
-        params = sum(p.numel() for p in model.parameters())
-        use_compile = settings.compile if settings.compile is not None else params > 10_000_000
+        use_compile = settings.compile
         self._features: Callable = self.model.features
         if use_compile:
             self._features = torch.compile(self.model.features, dynamic=False)
         self.compiled = use_compile
         per_sample = activation_bytes_per_sample(self.model, checkpoint.input_size)
         self.auto_batch = max(1, int(MEMORY_BUDGET_BYTES // max(per_sample, 1)))
+        if next(self.model.parameters()).device.type == "cpu":
+            self.auto_batch = min(self.auto_batch, CPU_MAX_BATCH)
         self._ig = IntegratedGradients(self._forward)
 
     def _forward(self, prev, cur, h, c, T_star, features: Callable | None = None):
