@@ -149,3 +149,18 @@ def test_saliency_on_builtin_data_with_moving_share(tiny_checkpoints, tmp_path, 
     mv = pd.read_csv(out / "moving_share.csv")
     assert len(mv) == 6 and mv["moving_area"].between(0, 1).all()
     assert json.loads((out / "manifest.json").read_text())["moving_origin"] == "ground-truth moving-object masks"
+
+
+def test_timeline_legend_has_one_entry_per_category():
+    from avo_xai.viz.plots import timeline_figure
+
+    top = pd.DataFrame({"model": ["avo"] * 6 + ["deepvo"] * 6, "frame": list(range(6)) * 2,
+                        "category": ["building", "sky", "building", "building", "road", "sky",
+                                     "sky", "sky", "car", "building", "building", "car"]})
+    colors = {"building": (70, 70, 70), "sky": (70, 130, 180), "road": (128, 64, 128), "car": (0, 0, 142)}
+    fig = timeline_figure(top, colors)
+    labels = [t.get_text() for t in fig.legends[0].get_texts()]
+    assert labels == ["building", "sky", "road", "car"]
+    # the strip of each model shows its top category per frame in the palette colour
+    strip = fig.axes[0].get_images()[0].get_array()
+    assert np.allclose(strip[0, 1], np.array(colors["sky"]) / 255.0)

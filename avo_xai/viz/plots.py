@@ -49,14 +49,16 @@ def timeline_figure(top: pd.DataFrame, colors: dict[str, tuple[int, int, int]], 
                   extent=(frames[0] - 0.5, frames[-1] + 0.5, 0, 1))
         ax.set_yticks([])
         ax.set_ylabel(model, rotation=0, ha="right", va="center")
-        used += [c for c in g["category"] if c not in used]
+        used = list(dict.fromkeys([*used, *g["category"]]))  # one legend entry per category
     axes[-1, 0].set_xlabel("frame")
     handles = [Patch(color=np.array(colors[c]) / 255.0, label=c) for c in used]
-    fig.legend(handles=handles, loc="lower center", ncol=min(6, len(handles)), fontsize=8, frameon=False,
-               bbox_to_anchor=(0.5, -0.02))
+    ncol = min(6, len(handles))
+    rows = -(-len(handles) // ncol)
+    fig.set_figheight(fig.get_figheight() + 0.22 * rows)
+    fig.legend(handles=handles, loc="lower center", ncol=ncol, fontsize=8, frameon=False, bbox_to_anchor=(0.5, 0.0))
     if title:
         fig.suptitle(title, fontsize=10)
-    fig.tight_layout(rect=(0, 0.12, 1, 1))
+    fig.tight_layout(rect=(0, 0.22 * rows / fig.get_figheight() + 0.04, 1, 1))
     return fig
 
 
