@@ -63,6 +63,17 @@ def frames(n: int, size, seed: int = 0) -> torch.Tensor:
         return torch.rand(n + 1, 3, *size, generator=g) - 0.5
 
 
+def best_of(repeats: int, fn):
+    """(seconds of the fastest of ``repeats`` calls, the last result): this machine's timings
+    vary by tens of percent from run to run."""
+    times = []
+    for _ in range(max(1, repeats)):
+        t = time.perf_counter()
+        result = fn()
+        times.append(time.perf_counter() - t)
+    return min(times), result
+
+
 def matmul_rate(device: str) -> float:
     n = 2048
     a, b = torch.randn(n, n, device=device), torch.randn(n, n, device=device)
@@ -93,12 +104,9 @@ def run_naive(model, prev, cur, state, steps):
     from avo_xai.attribution.engine import naive_attribution
     from avo_xai.attribution.targets import make_target
 
-    for p in model.parameters():
-        p.requires_grad_(True)
-    t = time.perf_counter()
     (a_prev, a_cur), _ = naive_attribution(model, prev, cur, state, make_target("tz"),
                                            torch.full_like(prev, -0.5), torch.full_like(cur, -0.5), steps)
-    return time.perf_counter() - t, torch.cat([a_prev, a_cur], 1)
+    return torch.cat([a_prev, a_cur], 1)
 
 
 def child(args) -> None:
@@ -110,9 +118,9 @@ def child(args) -> None:
     prev, cur = f[0:1].to(args.device), f[1:2].to(args.device)
     state = model.zero_state(1, prev)
     if args.child == "naive":
-        # the best of --repeats runs: this machine's timings vary by tens of percent run to run
-        runs = [run_naive(model, prev, cur, state, args.steps) for _ in range(args.repeats)]
-        secs, attr = min(r[0] for r in runs), runs[0][1]
+        for p in model.parameters():
+            p.requires_grad_(True)  # captum on the model as it comes
+        secs, attr = best_of(args.repeats, lambda: run_naive(model, prev, cur, state, args.steps))
     else:
         from avo_xai.attribution.engine import IGSettings, SequenceIG
 
@@ -120,12 +128,7 @@ def child(args) -> None:
         t = time.perf_counter()
         eng.attribute_frame(prev, cur, state, 1)  # warm-up (compile)
         warm = time.perf_counter() - t
-        times = []
-        for _ in range(args.repeats):
-            t = time.perf_counter()
-            fa = eng.attribute_frame(prev, cur, state, 1)
-            times.append(time.perf_counter() - t)
-        secs = min(times)
+        secs, fa = best_of(args.repeats, lambda: eng.attribute_frame(prev, cur, state, 1))
         attr = torch.cat([torch.from_numpy(fa.prev), torch.from_numpy(fa.cur)])[None]
         np.save(args.out + ".warm.npy", np.array([warm, eng.auto_batch, float(eng.compiled)]))
     np.save(args.out, attr.detach().cpu().numpy())
@@ -150,12 +153,7 @@ def linearity(args) -> dict:
     eng.explain(stack, range(1, 2), progress=False)  # warm-up
     out = {}
     for n in (args.frames, 2 * args.frames):
-        times = []
-        for _ in range(args.repeats):
-            t = time.perf_counter()
-            eng.explain(stack, range(1, 1 + n), progress=False)
-            times.append(time.perf_counter() - t)
-        out[n] = min(times)
+        out[n], _ = best_of(args.repeats, lambda n=n: eng.explain(stack, range(1, 1 + n), progress=False))
     del KittiSequence
     return out
 

@@ -90,11 +90,10 @@ class SequenceIG:
             p.requires_grad_(False)  # input gradients only: half the backward cost
         self.model.to(memory_format=torch.channels_last)
         self.target = make_target(settings.target, checkpoint.target_cov)
-        use_compile = settings.compile
         self._features: Callable = self.model.features
-        if use_compile:
+        if settings.compile:
             self._features = torch.compile(self.model.features, dynamic=False)
-        self.compiled = use_compile
+        self.compiled = settings.compile
         per_sample = activation_bytes_per_sample(self.model, checkpoint.input_size)
         self.auto_batch = max(1, int(MEMORY_BUDGET_BYTES // max(per_sample, 1)))
         if next(self.model.parameters()).device.type == "cpu":

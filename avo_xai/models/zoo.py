@@ -62,14 +62,15 @@ def entries() -> list[dict]:
             continue
         ckpt = load_checkpoint(path)
         prov = ckpt.provenance
+        stages = training_stages(prov)
         rows.append({
             "name": name, "file": str(path), "installed": True, "arch": ckpt.arch, "config": ckpt.config.name,
             "input_size": "x".join(map(str, ckpt.input_size)),
             "parameters": sum(p.numel() for p in ckpt.build_model().parameters()),
             "training_data": prov.get("data"), "train_seqs": prov.get("train_seqs"),
-            "epochs": "+".join(str(st["epochs"]) for st in training_stages(prov)),
+            "epochs": "+".join(str(st["epochs"]) for st in stages),
             "val_loss": prov.get("val_loss"),
-            "training_minutes": round(sum(st["seconds"] for st in training_stages(prov)) / 60.0, 1),
+            "training_minutes": round(sum(st["seconds"] for st in stages) / 60.0, 1),
             "metrics": prov.get("metrics", {}), "sha256": ckpt.sha256,
             "size_mb": round(path.stat().st_size / 1e6, 2),
         })

@@ -105,14 +105,12 @@ def train(settings: TrainSettings, out: str | os.PathLike, resume: bool = False,
     train_targets = np.concatenate([d.xi_star[m] for d, m in zip(data, sampler.train_mask)])
     mean, cov = target_statistics(train_targets)
     model = VONet(settings.arch, settings.config)
-    model.set_target_statistics(torch.as_tensor(mean), torch.as_tensor(np.sqrt(np.diag(cov))))
     init_info = None
     if settings.init and not resume:
         from avo_xai.models.checkpoint import load_checkpoint, load_into
 
         init_ckpt = load_checkpoint(settings.init)
         load_into(model, init_ckpt)  # another architecture or configuration is an error
-        model.set_target_statistics(torch.as_tensor(mean), torch.as_tensor(np.sqrt(np.diag(cov))))
         prov = init_ckpt.provenance
         before = prov.get("settings") or {}
         split = ("seed", "val_fraction", "train_seqs", "data_root")
@@ -123,6 +121,8 @@ def train(settings: TrainSettings, out: str | os.PathLike, resume: bool = False,
         init_info = {"path": str(settings.init), "sha256": init_ckpt.sha256, "epochs": prov.get("epochs"),
                      "training_seconds": prov.get("training_seconds"), "settings": prov.get("settings"),
                      "init": prov.get("init")}
+    # after the initial weights: the head works in units of this run's training targets
+    model.set_target_statistics(torch.as_tensor(mean), torch.as_tensor(np.sqrt(np.diag(cov))))
     model.to(memory_format=torch.channels_last)  # about 1.5x faster convolutions on CPUs
     criterion = PaperLoss(cov)
     opt = torch.optim.Adam(model.parameters(), lr=settings.lr)
