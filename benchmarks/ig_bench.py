@@ -5,12 +5,14 @@ the fp32 compute bound, measured side by side in one run.
 
 - naive: captum IntegratedGradients on the model as it comes (weights requiring grad,
   internal_batch_size=1, fp32 eager, contiguous layout);
-- engine: avo_xai.attribution.SequenceIG (frozen weights, channels_last, memory-bounded internal
-  batch of a few steps; torch.compile stays off: no faster here, 85 s to compile);
+- engine: avo_xai.attribution.SequenceIG (a frozen copy with BatchNorm folded, channels_last, the
+  path integrated after the affine first convolution, LSTM cells, a few steps a batch);
 - bound: FLOPs of one forward pass plus input gradient (torch's FlopCounterMode) x steps,
   divided by the measured float32 matmul rate.
-Also: relative L2 difference engine vs naive, peak memory of each (separate processes), and the
-cost of 2N frames against N (context pass included). Prints a table; writes JSON.
+Timings are interleaved in one process (naive, engine, matmul rate, repeated; the best of each
+counts), because this machine's speed drifts by tens of percent within minutes. Also: relative L2
+of engine vs naive and of both vs a float64 reference, peak memory of each (separate processes),
+and the cost of 2N frames against N (context pass included). Prints a table; writes JSON.
 """
 
 from __future__ import annotations
@@ -117,25 +119,42 @@ def child(args) -> None:
     f = frames(2, size)
     prev, cur = f[0:1].to(args.device), f[1:2].to(args.device)
     state = model.zero_state(1, prev)
-    if args.child == "naive":
-        for p in model.parameters():
-            p.requires_grad_(True)  # captum on the model as it comes
-        secs, attr = best_of(args.repeats, lambda: run_naive(model, prev, cur, state, args.steps))
-    else:
-        from avo_xai.attribution.engine import IGSettings, SequenceIG
-
-        eng = SequenceIG(model, ckpt, IGSettings(target="tz", baseline="black", steps=args.steps))
-        t = time.perf_counter()
-        eng.attribute_frame(prev, cur, state, 1)  # warm-up (compile)
-        warm = time.perf_counter() - t
-        secs, fa = best_of(args.repeats, lambda: eng.attribute_frame(prev, cur, state, 1))
-        attr = torch.cat([torch.from_numpy(fa.prev), torch.from_numpy(fa.cur)])[None]
-        np.save(args.out + ".warm.npy", np.array([warm, eng.auto_batch, float(eng.compiled)]))
+    attr = method_runner(args.child, model, ckpt, prev, cur, state, args.steps)()
     np.save(args.out, attr.detach().cpu().numpy())
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
     if args.device == "cuda":
         peak = torch.cuda.max_memory_allocated()
-    Path(args.out + ".json").write_text(json.dumps({"seconds": secs, "peak_bytes": peak}))
+    Path(args.out + ".json").write_text(json.dumps({"peak_bytes": peak}))
+
+
+def method_runner(method: str, model, ckpt, prev, cur, state, steps: int):
+    """A callable that attributes the pair once with ``method`` and returns (1, 6, H, W)."""
+    if method == "naive":
+        for p in model.parameters():
+            p.requires_grad_(True)  # captum on the model as it comes
+        return lambda: run_naive(model, prev, cur, state, steps)
+    if method == "fp64":
+        model = model.double()
+        for p in model.parameters():
+            p.requires_grad_(False)
+        p64, c64, s64 = prev.double(), cur.double(), tuple(t.double() for t in state)
+        from avo_xai.attribution.engine import naive_attribution
+        from avo_xai.attribution.targets import make_target
+
+        def run():
+            (a, b), _ = naive_attribution(model, p64, c64, s64, make_target("tz"), torch.full_like(p64, -0.5),
+                                          torch.full_like(c64, -0.5), steps, internal_batch=5)
+            return torch.cat([a, b], 1)
+        return run
+    from avo_xai.attribution.engine import IGSettings, SequenceIG
+
+    eng = SequenceIG(model, ckpt, IGSettings(target="tz", baseline="black", steps=steps))
+
+    def run_engine():
+        fa = eng.attribute_frame(prev, cur, state, 1)
+        return torch.cat([torch.from_numpy(fa.prev), torch.from_numpy(fa.cur)])[None]
+    run_engine.engine = eng
+    return run_engine
 
 
 def linearity(args) -> dict:
@@ -169,6 +188,7 @@ def main() -> None:
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--threads", type=int, default=os.cpu_count())
     ap.add_argument("--json", default="benchmarks/results/ig_bench.json")
+    ap.add_argument("--no-fp64", action="store_true", help="skip the float64 reference (about a minute)")
     ap.add_argument("--child", choices=["naive", "engine"], help=argparse.SUPPRESS)
     ap.add_argument("--out", help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -179,30 +199,50 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     tmp = Path(args.json).parent
     tmp.mkdir(parents=True, exist_ok=True)
-    results = {}
-    for method in ("naive", "engine"):
+    peaks = {}
+    for method in ("naive", "engine"):  # peak memory: one fresh process each
         out = str(tmp / f"_ig_{method}.npy")
         cmd = [sys.executable, __file__, "--child", method, "--out", out, "--config", args.config, "--arch", args.arch,
-               "--size", args.size, "--steps", str(args.steps), "--device", args.device, "--threads", str(args.threads),
-               "--repeats", str(args.repeats)]
+               "--size", args.size, "--steps", str(args.steps), "--device", args.device, "--threads", str(args.threads)]
         subprocess.run(cmd, check=True)
-        results[method] = json.loads(Path(out + ".json").read_text())
-        results[method]["attr"] = np.load(out)
-    warm, batch, compiled = np.load(str(tmp / "_ig_engine.npy") + ".warm.npy")
+        peaks[method] = json.loads(Path(out + ".json").read_text())["peak_bytes"]
     size = tuple(args.size_hw)
+    f = frames(2, size)
+    prev, cur = f[0:1].to(args.device), f[1:2].to(args.device)
+    runners = {}
+    for method in ("naive", "engine"):
+        model, ckpt = build(args.config, args.arch, size, args.device)
+        runners[method] = method_runner(method, model, ckpt, prev, cur, model.zero_state(1, prev), args.steps)
+    t = time.perf_counter()
+    runners["engine"]()  # warm-up
+    warm = time.perf_counter() - t
+    eng = runners["engine"].engine
+    batch, compiled = eng.auto_batch, eng.compiled
+    times = {"naive": [], "engine": []}
+    rates, attrs = [], {}
+    for _ in range(max(1, args.repeats)):  # interleaved: the machine's drift hits both alike
+        for method, run in runners.items():
+            secs, attrs[method] = best_of(1, run)
+            times[method].append(secs)
+        rates.append(matmul_rate(args.device))
     model, _ = build(args.config, args.arch, size, args.device)
     flops = flops_per_step(model, size, args.device)
-    rate = matmul_rate(args.device)
+    rate = max(rates)
     bound = flops * args.steps / rate
-    a, b = results["engine"]["attr"], results["naive"]["attr"]
+    a, b = attrs["engine"].detach().cpu().numpy(), attrs["naive"].detach().cpu().numpy()
     rel_l2 = float(np.linalg.norm(a - b) / np.linalg.norm(b))
+    fp64 = {}
+    if not args.no_fp64:  # how far each float32 result is from the float64 one
+        model, ckpt = build(args.config, args.arch, size, args.device)
+        ref = method_runner("fp64", model, ckpt, prev, cur, model.zero_state(1, prev), args.steps)().cpu().numpy()
+        fp64 = {m: float(np.linalg.norm(x - ref) / np.linalg.norm(ref)) for m, x in (("naive", b), ("engine", a))}
     lin = linearity(args)
     n1, n2 = sorted(lin)
-    naive_s, engine_s = results["naive"]["seconds"], results["engine"]["seconds"]
+    naive_s, engine_s = min(times["naive"]), min(times["engine"])
     gib = 2.0**30
     table = [
-        ("naive captum (batch 1, eager)", naive_s, results["naive"]["peak_bytes"] / gib),
-        ("avo-xai engine", engine_s, results["engine"]["peak_bytes"] / gib),
+        ("naive captum (batch 1, eager)", naive_s, peaks["naive"] / gib),
+        ("avo-xai engine", engine_s, peaks["engine"] / gib),
         ("fp32 compute bound", bound, float("nan")),
     ]
     print(f"IG of {args.arch}/{args.config} at {args.size}, {args.steps} steps, {args.device}, {args.threads} threads")
@@ -212,6 +252,8 @@ def main() -> None:
     print(f"engine speed-up over naive: {naive_s / engine_s:.2f}x (target >= 2)")
     print(f"engine at {100 * bound / engine_s:.0f}% of the compute bound (target >= 70%, aim 90%)")
     print(f"relative L2 engine vs naive: {rel_l2:.2e} (target <= 1e-3)")
+    if fp64:
+        print(f"relative L2 to float64 IG: naive {fp64['naive']:.2e}, engine {fp64['engine']:.2e}")
     print(f"{n2} frames vs {n1} frames incl. context: {lin[n2]:.1f} s / {lin[n1]:.1f} s = {lin[n2] / lin[n1]:.2f}x (target <= 2.1)")
     print(f"engine internal batch {int(batch)} steps, torch.compile {'on' if compiled else 'off'} "
           f"(cold compile and first frame {warm:.1f} s); forward+input-gradient {flops / 1e9:.1f} GFLOP per step, "
@@ -220,8 +262,8 @@ def main() -> None:
         "config": args.config, "arch": args.arch, "size": args.size, "steps": args.steps, "device": args.device,
         "threads": args.threads, "naive_s_per_frame": naive_s, "engine_s_per_frame": engine_s,
         "compute_bound_s_per_frame": bound, "speedup": naive_s / engine_s, "fraction_of_bound": bound / engine_s,
-        "relative_l2": rel_l2, "peak_gib": {"naive": results["naive"]["peak_bytes"] / gib,
-                                            "engine": results["engine"]["peak_bytes"] / gib},
+        "relative_l2": rel_l2, "relative_l2_to_fp64": fp64, "timings_s": times, "matmul_gflops_runs": [
+            r / 1e9 for r in rates], "peak_gib": {"naive": peaks["naive"] / gib, "engine": peaks["engine"] / gib},
         "linearity": {str(k): v for k, v in lin.items()}, "linearity_ratio": lin[n2] / lin[n1],
         "gflop_per_step": flops / 1e9, "matmul_gflops": rate / 1e9, "internal_batch": int(batch),
         "compiled": bool(compiled), "warmup_s": float(warm), "torch": torch.__version__}, indent=2))

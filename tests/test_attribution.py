@@ -89,33 +89,49 @@ def test_context_equals_running_the_prefix_by_hand(tiny_checkpoints, mini_stack)
     assert np.allclose(fa.cur, a_cur[0].numpy(), atol=1e-6 * np.abs(fa.cur).max() + 1e-9, rtol=1e-4)
 
 
-def test_state_reaches_the_lstm_batch_first_and_intact(tiny_checkpoints, mini_stack):
-    """Fails if captum's step expansion scrambles the recurrent state on its way to nn.LSTM."""
+def test_state_reaches_the_lstm_batch_first_and_intact(tiny_checkpoints, mini_stack, monkeypatch):
+    """Fails if captum's step expansion scrambles the recurrent state on its way to the LSTM."""
     engine = _engine(tiny_checkpoints["avo"], target="tz", steps=12, internal_batch=6)
     ctx = compute_context(engine.model, mini_stack)
     h_ref, c_ref = ctx.state_before(4)
     seen = []
+    lstm_step = engine.step.lstm_step
 
-    def hook(_module, args):
-        _, (h, c) = args
+    def spy(f, h, c):
         seen.append((h.detach().clone(), c.detach().clone()))
+        return lstm_step(f, h, c)
 
-    handle = engine.model.lstm.register_forward_pre_hook(hook)
-    try:
-        engine.explain(mini_stack, range(4, 5), context=ctx, progress=False)
-    finally:
-        handle.remove()
+    monkeypatch.setattr(engine.step, "lstm_step", spy)
+    engine.explain(mini_stack, range(4, 5), context=ctx, progress=False)
     layers, hidden = engine.model.config.lstm_layers, engine.model.config.lstm_hidden
-    assert len(seen) >= 2
+    assert len(seen) >= 2 and any(h.shape[0] == 6 for h, _ in seen)  # the 12 steps in batches of 6
     for h, c in seen:
-        assert h.shape[0] == layers and h.shape[2] == hidden
-        for b in range(h.shape[1]):  # every expanded example carries the frame's own state
-            assert torch.equal(h[:, b], h_ref[0]) and torch.equal(c[:, b], c_ref[0])
+        assert h.shape[1:] == (layers, hidden)
+        for b in range(h.shape[0]):  # every expanded example carries the frame's own state
+            assert torch.equal(h[b], h_ref[0]) and torch.equal(c[b], c_ref[0])
     # the nn.LSTM layout (layers, B, hidden) handed to captum is refused, not silently mixed up
     pair = mini_stack.pairs(4, 5)
+    z = engine.step.stem_output(pair)
     with pytest.raises(AvoXaiError, match="batch-first"):
-        engine._ig.attribute((pair[:, :3], pair[:, 3:]), additional_forward_args=(
-            h_ref.transpose(0, 1), c_ref.transpose(0, 1), None), n_steps=4)
+        engine._ig.attribute(z, additional_forward_args=(h_ref.transpose(0, 1), c_ref.transpose(0, 1), None),
+                             n_steps=4)
+
+
+def test_frozen_step_equals_the_model_step(tiny_checkpoints, mini_stack):
+    """The attribution copy (BatchNorm folded, path after the first convolution, LSTM cells) is
+    the same function as the model's own step, and its stem gradient pull-back is the transpose."""
+    engine = _engine(tiny_checkpoints["avo"], target="tz", steps=4)
+    ctx = compute_context(engine.model, mini_stack)
+    pairs = mini_stack.pairs(3, 6)
+    h, c = ctx.h[2:5], ctx.c[2:5]  # the states before frames 3, 4, 5
+    with torch.no_grad():
+        xi_model, _ = engine.model.step(pairs, (h, c))
+        xi_frozen = engine.step.xi_from_stem(engine.step.stem_output(pairs), h, c)
+    assert torch.allclose(xi_frozen, xi_model, rtol=1e-4, atol=1e-5 * float(xi_model.abs().max()))
+    x = pairs[:1].clone().requires_grad_(True)
+    g = torch.randn_like(engine.step.stem(x)).permute(0, 2, 3, 1)  # (N, H', W', C) as stem_output gives
+    (g_auto,) = torch.autograd.grad((engine.step.stem(x).permute(0, 2, 3, 1) * g).sum(), x)
+    assert torch.allclose(engine.step.stem_input_gradient(g, x.shape), g_auto, rtol=1e-4, atol=1e-5)
 
 
 def test_targets_and_baselines():

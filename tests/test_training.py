@@ -136,6 +136,48 @@ def test_training_writes_a_checkpoint_and_resumes(synth_root, tmp_path):
     assert again.history[0]["val_loss"] == pytest.approx(first.history[0]["val_loss"], rel=1e-6)
 
 
+def test_extra_roots_join_the_training_set(synth_root, tmp_path_factory, tmp_path):
+    from avo_xai.data.synthetic import SequenceSpec, write_sequence
+
+    other = tmp_path_factory.mktemp("train-data-other")
+    for seq in ("00", "01"):
+        write_sequence(SequenceSpec(seq=seq, n_frames=60, height=64, width=208, seed=4), other, workers=1,
+                       progress=False)
+    base = TrainSettings(arch="deepvo", config=CONFIGS["tiny"], train_seqs=("00", "01"), data_root=str(synth_root),
+                         data_label="unit-test synthetic", epochs=1, batch_size=4, min_len=1, max_len=2,
+                         lr=1e-3, seed=0, threads=1)
+    train(base, tmp_path / "one.pt", progress=False)
+    both = TrainSettings(**{**base.__dict__, "extra_roots": (str(other),)})
+    train(both, tmp_path / "two.pt", progress=False)
+    one, two = (load_checkpoint(tmp_path / n).provenance for n in ("one.pt", "two.pt"))
+    assert one["n_train_pairs"] + one["n_val_pairs"] == 2 * 59
+    assert two["n_train_pairs"] + two["n_val_pairs"] == 4 * 59
+    assert two["extra_roots"] == [str(other)] and two["settings"]["extra_roots"] == [str(other)]
+    assert "extra_roots" not in one["settings"]  # runs without extra data keep their old settings
+
+
+def test_train_cli_extra_seeds_render_more_builtin_worlds(synth_root, tmp_path, monkeypatch, capsys):
+    from avo_xai.cli.main import main
+    from avo_xai.data import builtin
+
+    monkeypatch.setenv("AVO_XAI_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setitem(builtin.BUILTIN_FRAMES, "04", 24)
+    common = ["train", "--model", "deepvo", "--config", "tiny", "--train-seqs", "04", "--epochs", "1",
+              "--batch-size", "4", "--min-len", "1", "--max-len", "2", "--threads", "1"]
+    assert main(common + ["--extra-seeds", "7", "--out", str(tmp_path / "d.pt")]) == 0, capsys.readouterr().err
+    prov = load_checkpoint(tmp_path / "d.pt").provenance
+    assert prov["data"] == f"built-in synthetic data (seeds {builtin.BUILTIN_SEED}, 7)"
+    assert prov["extra_roots"] == [str(builtin.builtin_dir(7))]
+    assert builtin.read_summary(builtin.builtin_dir(7), "04").seed == 7
+    assert prov["n_train_pairs"] + prov["n_val_pairs"] == 2 * 23
+    capsys.readouterr()
+    assert main(common + ["--extra-seeds", str(builtin.BUILTIN_SEED), "--out", str(tmp_path / "x.pt")]) == 1
+    assert "must differ" in capsys.readouterr().err
+    kitti = [a if a != "04" else "00" for a in common]
+    assert main(kitti + ["--extra-seeds", "7", "--kitti-root", str(synth_root), "--out", str(tmp_path / "x.pt")]) == 1
+    assert "does not combine with --kitti-root" in capsys.readouterr().err
+
+
 def test_train_cli_on_kitti_layout(synth_root, tmp_path, capsys):
     from avo_xai.cli.main import main
 

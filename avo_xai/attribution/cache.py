@@ -10,7 +10,7 @@ from pathlib import Path
 
 from avo_xai.attribution.result import FrameAttribution
 
-CACHE_VERSION = 1
+CACHE_VERSION = 2  # 2: the engine integrates after the first convolution (float32 rounding differs)
 
 
 class AttributionCache:

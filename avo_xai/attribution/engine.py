@@ -3,8 +3,9 @@
 captum integrates; this module supplies the explained function (pair (t-1, t) -> target(xi_t)
 with the LSTM state before t held fixed), its inputs (both frames, attributed separately),
 baselines and targets. The state travels batch-first through captum's step expansion.
-Speed comes from freezing the weights (no weight gradients), channels_last, a memory-bounded
-internal batch, and optionally torch.compile of the encoder.
+Speed comes from a frozen copy of the network laid out for input gradients (``_frozen``: BatchNorm
+folded, channels_last, the path integrated after the affine first convolution, LSTM cells without
+weight gradients) and a memory-bounded internal batch of a few steps.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ import torch
 from captum.attr import IntegratedGradients
 
 from avo_xai._progress import tqdm
+from avo_xai.attribution._frozen import FrozenStep
 from avo_xai.attribution.baselines import make_baseline
 from avo_xai.attribution.context import RecurrentContext, compute_context
 from avo_xai.attribution.result import AttributionResult, FrameAttribution
@@ -31,7 +33,7 @@ from avo_xai.models.vonet import VONet
 MEMORY_BUDGET_BYTES = 1.25 * 2**30  # activations of one internal batch
 # On CPUs a few IG steps a batch beat larger ones (the activations of bigger batches fall out
 # of cache; measured with benchmarks/ig_bench.py for the paper model at 192x640: 5 steps a batch
-# about 275 ms a step, 20 steps about 350-390 ms).
+# about 150-275 ms a step, 10 steps no faster, 20 steps about 350-390 ms).
 CPU_MAX_BATCH = 5
 
 
@@ -44,31 +46,24 @@ class IGSettings:
     tolerance: float | None = None  # raise steps (doubling) until completeness <= tolerance
     max_steps: int = 400
     warn_above: float = 0.05  # completeness warning threshold
-    compile: bool = False  # torch.compile of the encoder: no faster than eager channels_last on
-    # CPUs in our measurements, with a cold compile of about 85 s for the paper model
+    compile: bool = False  # torch.compile of the frozen encoder: no faster than eager channels_last
+    # on CPUs in our measurements, with a cold compile of about 85 s for the paper model
     seed: int = 0
 
     def to_dict(self) -> dict:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
 
 
-def activation_bytes_per_sample(model: VONet, size: tuple[int, int]) -> int:
-    """Rough bytes kept for backward per example: outputs of every encoder module, x2."""
-    total = 0
-
-    def hook(_m, _i, out):
-        nonlocal total
-        if isinstance(out, torch.Tensor):
-            total += out.numel() * out.element_size()
-
-    handles = [m.register_forward_hook(hook) for m in model.modules() if len(list(m.children())) == 0]
-    try:
-        with torch.no_grad():
-            model.features(torch.zeros(1, 6, *size))
-    finally:
-        for h in handles:
-            h.remove()
-    return 2 * total
+def activation_bytes_per_sample(step: FrozenStep, size: tuple[int, int]) -> int:
+    """Rough bytes kept for backward per IG step: outputs of every layer after the stem, x2."""
+    with torch.no_grad():
+        z = step.stem_output(torch.zeros(1, 6, *size))
+        total = z.numel()
+        x = z.permute(0, 3, 1, 2)
+        for conv in step.convs:
+            x = conv(x)
+            total += x.numel()
+    return 2 * 4 * total
 
 
 def _divisor_at_most(n: int, k: int) -> int:
@@ -86,35 +81,33 @@ class SequenceIG:
         self.ckpt = checkpoint
         self.settings = settings
         self.name = name or checkpoint.arch
-        for p in self.model.parameters():
-            p.requires_grad_(False)  # input gradients only: half the backward cost
-        self.model.to(memory_format=torch.channels_last)
+        self.step = FrozenStep(self.model)
         self.target = make_target(settings.target, checkpoint.target_cov)
-        self._features: Callable = self.model.features
+        self._features: Callable = self.step.features_from_stem
         if settings.compile:
-            self._features = torch.compile(self.model.features, dynamic=False)
+            self._features = torch.compile(self.step.features_from_stem, dynamic=False)
         self.compiled = settings.compile
-        per_sample = activation_bytes_per_sample(self.model, checkpoint.input_size)
+        per_sample = activation_bytes_per_sample(self.step, checkpoint.input_size)
         self.auto_batch = max(1, int(MEMORY_BUDGET_BYTES // max(per_sample, 1)))
         if next(self.model.parameters()).device.type == "cpu":
             self.auto_batch = min(self.auto_batch, CPU_MAX_BATCH)
-        self._ig = IntegratedGradients(self._forward)
+        # the path is integrated in the output space of the affine first convolution (the same
+        # straight line as in input space); captum returns the integrated gradient there, and
+        # attribute_frame pulls it back to the pixels and multiplies by (input - baseline)
+        self._ig = IntegratedGradients(self._forward, multiply_by_inputs=False)
 
-    def _forward(self, prev, cur, h, c, T_star, features: Callable | None = None):
-        if h.dim() != 3 or h.shape[0] != prev.shape[0] or h.shape[1:] != (self.model.config.lstm_layers,
-                                                                           self.model.config.lstm_hidden):
-            raise AvoXaiError(f"recurrent state of shape {tuple(h.shape)} does not fit a batch of "
-                              f"{prev.shape[0]}: states must be batch-first (B, layers, hidden)")
-        pair = torch.cat([prev, cur], dim=1).contiguous(memory_format=torch.channels_last)
-        f = (features or self._features)(pair)
-        out, _ = self.model._lstm(f.unsqueeze(1), (h, c))
-        return self.target(self.model.decode(out[:, 0]), T_star)
+    def _forward(self, z, h, c, T_star, features: Callable | None = None):
+        self.step.check_state(h, z.shape[0])
+        f = (features or self._features)(z)
+        out = self.step.lstm_step(f, h, c)
+        return self.target(self.step.xi_mean + self.step.xi_std * self.step.head(out), T_star)
 
     def explained_function(self, prev, cur, state, T_star=None) -> torch.Tensor:
         """F(x) for one frame (what IG integrates), for checks and notebooks (eager: a compiled
         encoder would recompile for this batch size)."""
+        z = self.step.stem_output(torch.cat([prev, cur], dim=1))
         with torch.no_grad():
-            return self._forward(prev, cur, state[0], state[1], T_star, features=self.model.features)
+            return self._forward(z, state[0], state[1], T_star, features=self.step.features_from_stem)
 
     def attribute_frame(self, prev: torch.Tensor, cur: torch.Tensor, state, frame: int,
                         T_star: torch.Tensor | None = None, steps: int | None = None) -> FrameAttribution:
@@ -124,17 +117,19 @@ class SequenceIG:
         t0 = time.perf_counter()
         bp = make_baseline(s.baseline, prev, seed=s.seed * 1000003 + 2 * frame)
         bc = make_baseline(s.baseline, cur, seed=s.seed * 1000003 + 2 * frame + 1)
+        pair, base = torch.cat([prev, cur], dim=1), torch.cat([bp, bc], dim=1)
+        z_x, z_b = self.step.stem_output(pair), self.step.stem_output(base)
+        f_x = float(self.explained_function(prev, cur, state, T_star))
+        f_b = float(self.explained_function(bp, bc, state, T_star))
         batch = _divisor_at_most(steps, s.internal_batch or self.auto_batch)
         while True:
-            (a_prev, a_cur), delta = self._ig.attribute(
-                (prev, cur), baselines=(bp, bc), additional_forward_args=(state[0], state[1], T_star),
-                n_steps=steps, method="gausslegendre", internal_batch_size=batch,
-                return_convergence_delta=True)
-            f_x = float(self.explained_function(prev, cur, state, T_star))
-            f_b = float(self.explained_function(bp, bc, state, T_star))
-            result = FrameAttribution(frame=frame, prev=a_prev[0].detach().numpy().astype(np.float32),
-                                      cur=a_cur[0].detach().numpy().astype(np.float32), f_input=f_x,
-                                      f_baseline=f_b, delta=float(delta[0]), steps=steps)
+            grad_z = self._ig.attribute(z_x, baselines=z_b, additional_forward_args=(state[0], state[1], T_star),
+                                        n_steps=steps, method="gausslegendre", internal_batch_size=batch)
+            attr = ((pair - base) * self.step.stem_input_gradient(grad_z, pair.shape))[0]
+            delta = float(attr.double().sum()) - (f_x - f_b)
+            result = FrameAttribution(frame=frame, prev=attr[:3].detach().numpy().astype(np.float32),
+                                      cur=attr[3:].detach().numpy().astype(np.float32), f_input=f_x,
+                                      f_baseline=f_b, delta=delta, steps=steps)
             if not (np.isfinite(result.prev).all() and np.isfinite(result.cur).all()):
                 raise NumericalError(f"{self.name}: attribution of frame {frame} holds NaN; try another "
                                      "--baseline or target")
@@ -185,15 +180,16 @@ class SequenceIG:
         return result
 
 
-def naive_attribution(model: VONet, prev, cur, state, target, baseline_prev, baseline_cur, steps: int):
+def naive_attribution(model: VONet, prev, cur, state, target, baseline_prev, baseline_cur, steps: int,
+                      internal_batch: int = 1):
     """captum used the plain way (weights requiring grad, batch of one step, no layout tuning):
-    the benchmark's reference."""
+    the benchmark's reference (run in float64 with a larger batch, its ground truth)."""
     def forward(p, c_, h, c):
         xi, _ = model.step(torch.cat([p, c_], dim=1), (h, c))
         return target(xi)
 
     ig = IntegratedGradients(forward)
     return ig.attribute((prev, cur), baselines=(baseline_prev, baseline_cur), additional_forward_args=state,
-                        n_steps=steps, internal_batch_size=1, return_convergence_delta=True)
+                        n_steps=steps, internal_batch_size=internal_batch, return_convergence_delta=True)
 
 

@@ -24,7 +24,7 @@ class FrameAttribution:
     cur: np.ndarray  # (3, H, W) w.r.t. frame t
     f_input: float  # F(x)
     f_baseline: float  # F(baseline)
-    delta: float  # sum(attr) - (F(x) - F(baseline)), captum's convergence delta
+    delta: float  # sum(attr) - (F(x) - F(baseline)), the convergence delta
     steps: int
     seconds: float = 0.0
 

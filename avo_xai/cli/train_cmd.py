@@ -31,6 +31,9 @@ from avo_xai.cli._common import kitti_root_option, parse_seqs, resolve_data
               help="Probability of mirroring a training window (the paper uses none).")
 @click.option("--skip", type=click.FloatRange(0, 1), default=0.0, show_default=True,
               help="Share of training batches whose windows take every other frame (twice the motion).")
+@click.option("--extra-seeds", default=None,
+              help="Also train on the training sequences of more built-in worlds, rendered with these "
+                   "generator seeds (comma-separated; built-in data only).")
 @click.option("--input-size", default=None, help="HEIGHTxWIDTH fed to the network (default: the config's).")
 @click.option("--eval-seqs", default=None, help="After training, evaluate on these sequences and record the metrics.")
 @click.option("--seed", type=int, default=0, show_default=True)
@@ -39,7 +42,8 @@ from avo_xai.cli._common import kitti_root_option, parse_seqs, resolve_data
 @click.option("--resume", is_flag=True, help="Continue the run whose state sits beside --out.")
 @click.option("--out", required=True, type=click.Path(dir_okay=False, path_type=Path), help="Checkpoint to write.")
 def train(arch, config_name, kitti_root, train_seqs, camera, epochs, batch_size, min_len, max_len, len_warmup, lr,
-          lr_decay, threads, patience, flip, input_size, eval_seqs, seed, init, skip, resume, out) -> None:
+          lr_decay, threads, patience, flip, extra_seeds, input_size, eval_seqs, seed, init, skip, resume,
+          out) -> None:
     """Train a VO model (Adam, random sub-sequences, early stopping on 5 % held-out data)."""
     from avo_xai.cli.synth_cmd import parse_size
     from avo_xai.errors import AvoXaiError
@@ -54,8 +58,24 @@ def train(arch, config_name, kitti_root, train_seqs, camera, epochs, batch_size,
     if input_size:
         config = config.with_input_size(parse_size(input_size))
     source = resolve_data(kitti_root, seqs)
+    extra_roots, label = (), source.label
+    if extra_seeds:
+        from avo_xai.cli._common import split_list
+        from avo_xai.data.builtin import BUILTIN_SEED, ensure_builtin
+
+        if not source.builtin:
+            raise AvoXaiError("--extra-seeds renders more built-in worlds; it does not combine with --kitti-root")
+        try:
+            seeds = [int(v) for v in split_list(extra_seeds, "--extra-seeds")]
+        except ValueError:
+            raise AvoXaiError(f"--extra-seeds {extra_seeds!r}: give integers, e.g. 2027,2028") from None
+        if BUILTIN_SEED in seeds or len(set(seeds)) != len(seeds):
+            raise AvoXaiError(f"--extra-seeds {extra_seeds}: seeds must differ from each other and from the "
+                              f"built-in seed {BUILTIN_SEED}")
+        extra_roots = tuple(str(ensure_builtin(seqs, seed=sd)) for sd in seeds)
+        label = f"built-in synthetic data (seeds {', '.join(str(v) for v in [BUILTIN_SEED, *seeds])})"
     settings = TrainSettings(arch=arch, config=config, train_seqs=tuple(seqs), data_root=str(source.root),
-                             data_label=source.label, camera=camera, epochs=epochs, batch_size=batch_size,
+                             data_label=label, extra_roots=extra_roots, camera=camera, epochs=epochs, batch_size=batch_size,
                              min_len=min_len, max_len=max_len, lr=lr, patience=patience, flip=flip, seed=seed,
                              lr_decay=lr_decay, threads=threads, len_warmup=len_warmup,
                              init=str(init) if init else None, skip=skip)

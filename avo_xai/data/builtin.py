@@ -37,19 +37,21 @@ def cache_dir() -> Path:
     return Path(env).expanduser() if env else Path(platformdirs.user_cache_dir("avo-xai"))
 
 
-def builtin_dir() -> Path:
+def builtin_dir(seed: int = BUILTIN_SEED) -> Path:
+    """KITTI root of the built-in set; other seeds are other worlds of the same generator (extra
+    training data, see ``avo-xai train --extra-seeds``)."""
     h, w = BUILTIN_SIZE
-    return cache_dir() / "builtin" / f"v{GENERATOR_VERSION}-seed{BUILTIN_SEED}-{h}x{w}"
+    return cache_dir() / "builtin" / f"v{GENERATOR_VERSION}-seed{seed}-{h}x{w}"
 
 
-def builtin_spec(seq: str) -> SequenceSpec:
+def builtin_spec(seq: str, seed: int = BUILTIN_SEED) -> SequenceSpec:
     seq = f"{int(seq):02d}"
     if seq not in BUILTIN_FRAMES:
         known = ", ".join(sorted(BUILTIN_FRAMES))
         raise DataError(f"the built-in data has no sequence {seq} (it has {known}); "
                         "give --kitti-root for KITTI sequences 11-21")
     h, w = BUILTIN_SIZE
-    return SequenceSpec(seq=seq, n_frames=BUILTIN_FRAMES[seq], height=h, width=w, seed=BUILTIN_SEED)
+    return SequenceSpec(seq=seq, n_frames=BUILTIN_FRAMES[seq], height=h, width=w, seed=seed)
 
 
 @contextlib.contextmanager
@@ -64,10 +66,11 @@ def _locked(root: Path) -> Iterator[None]:
             fcntl.flock(fh, fcntl.LOCK_UN)
 
 
-def ensure_builtin(sequences: Iterable[str] | None = None, progress: bool = True) -> Path:
+def ensure_builtin(sequences: Iterable[str] | None = None, progress: bool = True,
+                   seed: int = BUILTIN_SEED) -> Path:
     """Render whatever of the requested built-in sequences is missing; return the KITTI root."""
-    root = builtin_dir()
-    wanted = [builtin_spec(s) for s in (sequences if sequences is not None else BUILTIN_FRAMES)]
+    root = builtin_dir(seed)
+    wanted = [builtin_spec(s, seed) for s in (sequences if sequences is not None else BUILTIN_FRAMES)]
     missing = [s for s in wanted if not _complete(root, s)]
     if missing:
         with _locked(root):

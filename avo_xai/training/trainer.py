@@ -52,11 +52,15 @@ class TrainSettings:
     len_warmup: int = 0  # the first epochs train on windows of min_len only (encoder first)
     init: str | None = None  # fine-tune: start from this checkpoint's weights
     skip: float = 0.0  # share of batches that take every other frame (faster motion, more variety)
+    extra_roots: tuple[str, ...] = ()  # more KITTI roots whose train_seqs join the training set
 
     def to_dict(self) -> dict:
         d = asdict(self)
         d["config"] = self.config.to_dict()
         d["train_seqs"] = list(self.train_seqs)
+        d["extra_roots"] = list(self.extra_roots)
+        if not self.extra_roots:  # settings of runs from before the option compare equal
+            del d["extra_roots"]
         return d
 
 
@@ -98,8 +102,8 @@ def train(settings: TrainSettings, out: str | os.PathLike, resume: bool = False,
     torch.set_num_threads(settings.threads or os.cpu_count() or 1)
     torch.manual_seed(settings.seed)
     size = tuple(settings.config.input_size)
-    data = [load_sequence_data(Path(settings.data_root), s, size, settings.camera, progress)
-            for s in settings.train_seqs]
+    data = [load_sequence_data(Path(root), s, size, settings.camera, progress)
+            for root in (settings.data_root, *settings.extra_roots) for s in settings.train_seqs]
     sampler = WindowSampler([d.n_pairs for d in data], settings.min_len, settings.max_len,
                             settings.batch_size, settings.val_fraction, seed=settings.seed, skip=settings.skip)
     train_targets = np.concatenate([d.xi_star[m] for d, m in zip(data, sampler.train_mask)])
@@ -113,8 +117,8 @@ def train(settings: TrainSettings, out: str | os.PathLike, resume: bool = False,
         load_into(model, init_ckpt)  # another architecture or configuration is an error
         prov = init_ckpt.provenance
         before = prov.get("settings") or {}
-        split = ("seed", "val_fraction", "train_seqs", "data_root")
-        if any(before.get(k) != settings.to_dict()[k] for k in split):
+        split = ("seed", "val_fraction", "train_seqs", "data_root", "extra_roots")
+        if any(before.get(k, []) != settings.to_dict().get(k, []) for k in split):
             warnings.warn(f"{settings.init} was trained with another validation split (seed, "
                           "val_fraction, train_seqs or data differ): the validation loss of this run "
                           "includes frames that model trained on", stacklevel=2)
@@ -150,6 +154,7 @@ def train(settings: TrainSettings, out: str | os.PathLike, resume: bool = False,
         pass  # a fresh run overwrites; --resume continues instead
     provenance = {
         "data": settings.data_label, "data_root": settings.data_root, "train_seqs": list(settings.train_seqs),
+        "extra_roots": list(settings.extra_roots),
         "n_train_pairs": sampler.n_train_pairs, "n_val_pairs": sampler.n_val_pairs,
         "settings": settings.to_dict(), "init": init_info,
     }
