@@ -103,9 +103,11 @@ class SequenceIG:
         return self.target(self.step.xi_mean + self.step.xi_std * self.step.head(out), T_star)
 
     def explained_function(self, prev, cur, state, T_star=None) -> torch.Tensor:
-        """F(x) for one frame (what IG integrates), for checks and notebooks (eager: a compiled
-        encoder would recompile for this batch size)."""
-        z = self.step.stem_output(torch.cat([prev, cur], dim=1))
+        """F(x) for one frame (what IG integrates), for checks and notebooks."""
+        return self._value(self.step.stem_output(torch.cat([prev, cur], dim=1)), state, T_star)
+
+    def _value(self, z, state, T_star) -> torch.Tensor:
+        # eager: a compiled encoder would recompile for this batch size
         with torch.no_grad():
             return self._forward(z, state[0], state[1], T_star, features=self.step.features_from_stem)
 
@@ -119,8 +121,7 @@ class SequenceIG:
         bc = make_baseline(s.baseline, cur, seed=s.seed * 1000003 + 2 * frame + 1)
         pair, base = torch.cat([prev, cur], dim=1), torch.cat([bp, bc], dim=1)
         z_x, z_b = self.step.stem_output(pair), self.step.stem_output(base)
-        f_x = float(self.explained_function(prev, cur, state, T_star))
-        f_b = float(self.explained_function(bp, bc, state, T_star))
+        f_x, f_b = float(self._value(z_x, state, T_star)), float(self._value(z_b, state, T_star))
         batch = _divisor_at_most(steps, s.internal_batch or self.auto_batch)
         while True:
             grad_z = self._ig.attribute(z_x, baselines=z_b, additional_forward_args=(state[0], state[1], T_star),
