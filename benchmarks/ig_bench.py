@@ -160,7 +160,6 @@ def method_runner(method: str, model, ckpt, prev, cur, state, steps: int):
 def linearity(args) -> dict:
     """Engine time for N and 2N frames of a sequence, context pass included."""
     from avo_xai.attribution.engine import IGSettings, SequenceIG
-    from avo_xai.data.kitti import KittiSequence
     from avo_xai.inference.frames import FrameStack
 
     size = tuple(args.size_hw)
@@ -170,10 +169,11 @@ def linearity(args) -> dict:
     stack = FrameStack(sequence=type("S", (), {"seq": "bench"})(), frames=range(len(f)), size=size,
                        data=((f + 0.5) * 255).round().clamp(0, 255).to(torch.uint8).numpy())
     eng.explain(stack, range(1, 2), progress=False)  # warm-up
-    out = {}
-    for n in (args.frames, 2 * args.frames):
-        out[n], _ = best_of(args.repeats, lambda n=n: eng.explain(stack, range(1, 1 + n), progress=False))
-    del KittiSequence
+    out = {args.frames: float("inf"), 2 * args.frames: float("inf")}
+    for _ in range(max(1, args.repeats)):  # interleaved, as the method timings
+        for n in out:
+            secs, _ = best_of(1, lambda n=n: eng.explain(stack, range(1, 1 + n), progress=False))
+            out[n] = min(out[n], secs)
     return out
 
 
