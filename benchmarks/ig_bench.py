@@ -119,8 +119,7 @@ def child(args) -> None:
     f = frames(2, size)
     prev, cur = f[0:1].to(args.device), f[1:2].to(args.device)
     state = model.zero_state(1, prev)
-    attr = method_runner(args.child, model, ckpt, prev, cur, state, args.steps)()
-    np.save(args.out, attr.detach().cpu().numpy())
+    method_runner(args.child, model, ckpt, prev, cur, state, args.steps)()
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
     if args.device == "cuda":
         peak = torch.cuda.max_memory_allocated()
@@ -201,7 +200,7 @@ def main() -> None:
     tmp.mkdir(parents=True, exist_ok=True)
     peaks = {}
     for method in ("naive", "engine"):  # peak memory: one fresh process each
-        out = str(tmp / f"_ig_{method}.npy")
+        out = str(tmp / f"_ig_{method}")
         cmd = [sys.executable, __file__, "--child", method, "--out", out, "--config", args.config, "--arch", args.arch,
                "--size", args.size, "--steps", str(args.steps), "--device", args.device, "--threads", str(args.threads)]
         subprocess.run(cmd, check=True)

@@ -90,6 +90,8 @@ class FrozenStep(nn.Module):
                                    getattr(self.lstm, f"bias_hh_l{k}"))
         return x
 
-    def xi_from_stem(self, z: torch.Tensor, h: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
-        out = self.lstm_step(self.features_from_stem(z), h, c)
+    def decode(self, out: torch.Tensor) -> torch.Tensor:
         return self.xi_mean + self.xi_std * self.head(out)
+
+    def xi_from_stem(self, z: torch.Tensor, h: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+        return self.decode(self.lstm_step(self.features_from_stem(z), h, c))

@@ -97,10 +97,8 @@ class SequenceIG:
         self._ig = IntegratedGradients(self._forward, multiply_by_inputs=False)
 
     def _forward(self, z, h, c, T_star, features: Callable | None = None):
-        self.step.check_state(h, z.shape[0])
-        f = (features or self._features)(z)
-        out = self.step.lstm_step(f, h, c)
-        return self.target(self.step.xi_mean + self.step.xi_std * self.step.head(out), T_star)
+        out = self.step.lstm_step((features or self._features)(z), h, c)  # checks the state layout
+        return self.target(self.step.decode(out), T_star)
 
     def explained_function(self, prev, cur, state, T_star=None) -> torch.Tensor:
         """F(x) for one frame (what IG integrates), for checks and notebooks."""

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from avo_xai.cli._common import kitti_root_option, parse_seqs, resolve_data
+from avo_xai.cli._common import kitti_root_option, parse_seqs, resolve_data, split_list
 
 
 @click.command()
@@ -60,7 +60,6 @@ def train(arch, config_name, kitti_root, train_seqs, camera, epochs, batch_size,
     source = resolve_data(kitti_root, seqs)
     extra_roots, label = (), source.label
     if extra_seeds:
-        from avo_xai.cli._common import split_list
         from avo_xai.data.builtin import BUILTIN_SEED, ensure_builtin
 
         if not source.builtin:
