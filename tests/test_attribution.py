@@ -117,6 +117,29 @@ def test_state_reaches_the_lstm_batch_first_and_intact(tiny_checkpoints, mini_st
                              n_steps=4)
 
 
+def test_ig_steps_run_with_freed_memory_kept_and_the_heap_is_given_back(tiny_checkpoints, mini_stack,
+                                                                          monkeypatch):
+    """Every IG step runs inside retained_heap (no page faults on each step's activations); the
+    block is re-entrant and ends with the allocator as it was."""
+    from avo_xai.attribution import _heap
+
+    engine = _engine(tiny_checkpoints["avo"], target="tz", steps=4)
+    inside = []
+    lstm_step = engine.step.lstm_step
+    monkeypatch.setattr(engine.step, "lstm_step", lambda f, h, c: inside.append(_heap.active()) or lstm_step(f, h, c))
+    engine.explain(mini_stack, range(2, 4), progress=False)
+    assert inside and all(inside)
+    assert not _heap.active()
+    with _heap.retained_heap():
+        with _heap.retained_heap():
+            assert _heap.active()
+        assert _heap.active()  # the inner block does not end the outer one
+    assert not _heap.active()
+    with pytest.raises(RuntimeError), _heap.retained_heap():
+        raise RuntimeError("an error inside")
+    assert not _heap.active()
+
+
 def test_frozen_step_equals_the_model_step(tiny_checkpoints, mini_stack):
     """The attribution copy (BatchNorm folded, path after the first convolution, LSTM cells) is
     the same function as the model's own step, and its stem gradient pull-back is the transpose."""

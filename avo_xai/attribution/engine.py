@@ -5,7 +5,8 @@ with the LSTM state before t held fixed), its inputs (both frames, attributed se
 baselines and targets. The state travels batch-first through captum's step expansion.
 Speed comes from a frozen copy of the network laid out for input gradients (``_frozen``: BatchNorm
 folded, channels_last, the path integrated after the affine first convolution, LSTM cells without
-weight gradients) and a memory-bounded internal batch of a few steps.
+weight gradients), a memory-bounded internal batch of a few steps, and freed memory kept in the
+process while it runs (``_heap``: no page faults on every step's activations).
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from captum.attr import IntegratedGradients
 
 from avo_xai._progress import tqdm
 from avo_xai.attribution._frozen import FrozenStep
+from avo_xai.attribution._heap import retained_heap
 from avo_xai.attribution.baselines import make_baseline
 from avo_xai.attribution.context import RecurrentContext, compute_context
 from avo_xai.attribution.result import AttributionResult, FrameAttribution
@@ -112,6 +114,10 @@ class SequenceIG:
     def attribute_frame(self, prev: torch.Tensor, cur: torch.Tensor, state, frame: int,
                         T_star: torch.Tensor | None = None, steps: int | None = None) -> FrameAttribution:
         """IG of one frame: inputs (1, 3, H, W) each, state (h, c) batch-first."""
+        with retained_heap():  # no page faults on every step's activations
+            return self._attribute_frame(prev, cur, state, frame, T_star, steps)
+
+    def _attribute_frame(self, prev, cur, state, frame, T_star, steps) -> FrameAttribution:
         s = self.settings
         steps = steps or s.steps
         t0 = time.perf_counter()
@@ -157,18 +163,19 @@ class SequenceIG:
                                    seq=stack.sequence.seq, target=s.target, baseline=s.baseline, steps=s.steps,
                                    input_size=tuple(self.ckpt.input_size), context_seconds=context.seconds,
                                    data=data_label)
-        for t in tqdm(frames, desc=f"IG {self.name} seq {stack.sequence.seq}", unit="frame",
-                      disable=not progress, leave=False):
-            fa = cache.get(self, stack, t) if cache is not None else None
-            if fa is None:
-                pair = stack.pairs(t, t + 1)
-                prev = pair[:, :3].contiguous()
-                cur = pair[:, 3:].contiguous()
-                fa = self.attribute_frame(prev, cur, context.state_before(t), t,
-                                          None if T_star is None else T_star[t])
-                if cache is not None:
-                    cache.put(self, stack, fa)
-            result.frames.append(fa)
+        with retained_heap():  # across frames too: each frame's first steps would fault again
+            for t in tqdm(frames, desc=f"IG {self.name} seq {stack.sequence.seq}", unit="frame",
+                          disable=not progress, leave=False):
+                fa = cache.get(self, stack, t) if cache is not None else None
+                if fa is None:
+                    pair = stack.pairs(t, t + 1)
+                    prev = pair[:, :3].contiguous()
+                    cur = pair[:, 3:].contiguous()
+                    fa = self.attribute_frame(prev, cur, context.state_before(t), t,
+                                              None if T_star is None else T_star[t])
+                    if cache is not None:
+                        cache.put(self, stack, fa)
+                result.frames.append(fa)
         result.seconds = time.perf_counter() - t0
         bad = [f.frame for f in result.frames if f.completeness > s.warn_above]
         if bad:
