@@ -7,6 +7,8 @@ the fp32 compute bound, measured side by side in one run.
   internal_batch_size=1, fp32 eager, contiguous layout);
 - engine: avo_xai.attribution.SequenceIG (a frozen copy with BatchNorm folded, channels_last, the
   path integrated after the affine first convolution, LSTM cells, a few steps a batch);
+- matched: naive's layout and order of operations (contiguous, BatchNorm unfused, path in input
+  space), only frozen and batched: how close float32 gets when nothing but the batching changes;
 - bound: FLOPs of one forward pass plus input gradient (torch's FlopCounterMode) x steps,
   divided by the measured float32 matmul rate.
 Timings are interleaved in one process (naive, engine, matmul rate, repeated; the best of each
@@ -145,6 +147,14 @@ def method_runner(method: str, model, ckpt, prev, cur, state, steps: int):
                                           torch.full_like(c64, -0.5), steps, internal_batch=5)
             return torch.cat([a, b], 1)
         return run
+    if method == "matched":  # naive's layout and order of operations, only batched and frozen
+        for p in model.parameters():
+            p.requires_grad_(False)
+        from avo_xai.attribution.engine import naive_attribution
+        from avo_xai.attribution.targets import make_target
+
+        return lambda: torch.cat(naive_attribution(model, prev, cur, state, make_target("tz"), torch.full_like(prev, -0.5),
+                                                   torch.full_like(cur, -0.5), steps, internal_batch=5)[0], 1)
     from avo_xai.attribution.engine import IGSettings, SequenceIG
 
     eng = SequenceIG(model, ckpt, IGSettings(target="tz", baseline="black", steps=steps))
@@ -209,7 +219,7 @@ def main() -> None:
     f = frames(2, size)
     prev, cur = f[0:1].to(args.device), f[1:2].to(args.device)
     runners = {}
-    for method in ("naive", "engine"):
+    for method in ("naive", "engine", "matched"):
         model, ckpt = build(args.config, args.arch, size, args.device)
         runners[method] = method_runner(method, model, ckpt, prev, cur, model.zero_state(1, prev), args.steps)
     t = time.perf_counter()
@@ -217,7 +227,7 @@ def main() -> None:
     warm = time.perf_counter() - t
     eng = runners["engine"].engine
     batch, compiled = eng.auto_batch, eng.compiled
-    times = {"naive": [], "engine": []}
+    times = {"naive": [], "engine": [], "matched": []}
     rates, attrs = [], {}
     for _ in range(max(1, args.repeats)):  # interleaved: the machine's drift hits both alike
         for method, run in runners.items():
@@ -230,6 +240,7 @@ def main() -> None:
     bound = flops * args.steps / rate
     a, b = attrs["engine"].detach().cpu().numpy(), attrs["naive"].detach().cpu().numpy()
     rel_l2 = float(np.linalg.norm(a - b) / np.linalg.norm(b))
+    rel_l2_matched = float(np.linalg.norm(attrs["matched"].detach().cpu().numpy() - b) / np.linalg.norm(b))
     fp64 = {}
     if not args.no_fp64:  # how far each float32 result is from the float64 one
         model, ckpt = build(args.config, args.arch, size, args.device)
@@ -243,6 +254,7 @@ def main() -> None:
         ("naive captum (batch 1, eager)", naive_s, peaks["naive"] / gib),
         ("avo-xai engine", engine_s, peaks["engine"] / gib),
         ("fp32 compute bound", bound, float("nan")),
+        ("naive's layout, frozen, batch 5", min(times["matched"]), float("nan")),
     ]
     print(f"IG of {args.arch}/{args.config} at {args.size}, {args.steps} steps, {args.device}, {args.threads} threads")
     print(f"{'method':34s} {'s/frame':>9s} {'peak GiB':>9s}")
@@ -251,6 +263,8 @@ def main() -> None:
     print(f"engine speed-up over naive: {naive_s / engine_s:.2f}x (target >= 2)")
     print(f"engine at {100 * bound / engine_s:.0f}% of the compute bound (target >= 70%, aim 90%)")
     print(f"relative L2 engine vs naive: {rel_l2:.2e} (target <= 1e-3)")
+    print(f"relative L2 naive's layout (frozen, batch 5) vs naive: {rel_l2_matched:.2e}, "
+          f"{naive_s / min(times['matched']):.2f}x faster than naive")
     if fp64:
         print(f"relative L2 to float64 IG: naive {fp64['naive']:.2e}, engine {fp64['engine']:.2e}")
     print(f"{n2} frames vs {n1} frames incl. context: {lin[n2]:.1f} s / {lin[n1]:.1f} s = {lin[n2] / lin[n1]:.2f}x (target <= 2.1)")
@@ -261,7 +275,8 @@ def main() -> None:
         "config": args.config, "arch": args.arch, "size": args.size, "steps": args.steps, "device": args.device,
         "threads": args.threads, "naive_s_per_frame": naive_s, "engine_s_per_frame": engine_s,
         "compute_bound_s_per_frame": bound, "speedup": naive_s / engine_s, "fraction_of_bound": bound / engine_s,
-        "relative_l2": rel_l2, "relative_l2_to_fp64": fp64, "timings_s": times, "matmul_gflops_runs": [
+        "relative_l2": rel_l2, "relative_l2_to_fp64": fp64,
+        "matched_layout": {"s_per_frame": min(times["matched"]), "relative_l2_to_naive": rel_l2_matched}, "timings_s": times, "matmul_gflops_runs": [
             r / 1e9 for r in rates], "peak_gib": {"naive": peaks["naive"] / gib, "engine": peaks["engine"] / gib},
         "linearity": {str(k): v for k, v in lin.items()}, "linearity_ratio": lin[n2] / lin[n1],
         "gflop_per_step": flops / 1e9, "matmul_gflops": rate / 1e9, "internal_batch": int(batch),
