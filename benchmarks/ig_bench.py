@@ -134,25 +134,15 @@ def method_runner(method: str, model, ckpt, prev, cur, state, steps: int):
         for p in model.parameters():
             p.requires_grad_(True)  # captum on the model as it comes
         return lambda: run_naive(model, prev, cur, state, steps)
-    if method == "fp64":
-        model = model.double()
-        for p in model.parameters():
-            p.requires_grad_(False)
-        p64, c64, s64 = prev.double(), cur.double(), tuple(t.double() for t in state)
+    if method in ("fp64", "matched"):  # naive's layout and order of operations, only frozen and batched;
+        # fp64: the same in float64, the reference
         from avo_xai.attribution.engine import naive_attribution
         from avo_xai.attribution.targets import make_target
 
-        def run():
-            (a, b), _ = naive_attribution(model, p64, c64, s64, make_target("tz"), torch.full_like(p64, -0.5),
-                                          torch.full_like(c64, -0.5), steps, internal_batch=5)
-            return torch.cat([a, b], 1)
-        return run
-    if method == "matched":  # naive's layout and order of operations, only batched and frozen
+        if method == "fp64":
+            model, prev, cur, state = model.double(), prev.double(), cur.double(), tuple(t.double() for t in state)
         for p in model.parameters():
             p.requires_grad_(False)
-        from avo_xai.attribution.engine import naive_attribution
-        from avo_xai.attribution.targets import make_target
-
         return lambda: torch.cat(naive_attribution(model, prev, cur, state, make_target("tz"), torch.full_like(prev, -0.5),
                                                    torch.full_like(cur, -0.5), steps, internal_batch=5)[0], 1)
     from avo_xai.attribution.engine import IGSettings, SequenceIG
