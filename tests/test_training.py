@@ -136,6 +136,47 @@ def test_training_writes_a_checkpoint_and_resumes(synth_root, tmp_path):
     assert again.history[0]["val_loss"] == pytest.approx(first.history[0]["val_loss"], rel=1e-6)
 
 
+def test_bf16_encoder_autocast_keeps_the_pose_in_float32():
+    from avo_xai.models.vonet import VONet
+
+    torch.manual_seed(0)
+    model = VONet("avo", CONFIGS["tiny"]).eval()
+    pairs = torch.rand(2, 3, 6, 32, 104) - 0.5
+    with torch.no_grad():
+        exact, _ = model(pairs)
+        mixed, _ = model(pairs, encoder_dtype=torch.bfloat16)
+        feats = model.features(pairs.flatten(0, 1))
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            low = model.features(pairs.flatten(0, 1))
+    assert mixed.dtype == torch.float32
+    assert not torch.equal(mixed, exact) and not torch.equal(low, feats)  # the encoder really ran in bfloat16
+    assert torch.allclose(mixed, exact, rtol=0.05, atol=0.05 * float(exact.abs().max()))
+    assert float((low.float() - feats).norm() / feats.norm()) < 0.02
+
+
+def test_ema_training_validates_and_saves_the_averaged_weights(synth_root, tmp_path):
+    settings = TrainSettings(arch="deepvo", config=CONFIGS["tiny"], train_seqs=("00", "01"), data_root=str(synth_root),
+                             data_label="unit-test synthetic", epochs=1, batch_size=4, min_len=1, max_len=2,
+                             lr=1e-3, seed=0, threads=1, precision="bf16", ema=0.9)
+    out = tmp_path / "ema.pt"
+    train(settings, out, progress=False)
+    state = torch.load(state_path(out), weights_only=False)
+    saved = load_checkpoint(out).state_dict
+    averaged = {k.removeprefix("module."): v for k, v in state["ema"].items() if k.startswith("module.")}
+    assert set(averaged) == set(saved)
+    for key, value in saved.items():
+        assert torch.equal(value, averaged[key]), key  # the checkpoint holds the average ...
+    assert any(not torch.equal(saved[k], state["model"][k]) for k in saved)  # ... not the last weights
+    assert load_checkpoint(out).provenance["settings"]["ema"] == 0.9
+    assert load_checkpoint(out).provenance["settings"]["precision"] == "bf16"
+    more = TrainSettings(**{**settings.__dict__, "epochs": 2})
+    state["settings"]["epochs"] = 2
+    torch.save(state, state_path(out))
+    assert [h["epoch"] for h in train(more, out, resume=True, progress=False).history] == [1, 2]
+    with pytest.raises(Exception, match="precision"):
+        train(TrainSettings(**{**settings.__dict__, "precision": "fp8"}), tmp_path / "x.pt", progress=False)
+
+
 def test_extra_roots_join_the_training_set(synth_root, tmp_path_factory, tmp_path):
     from avo_xai.data.synthetic import SequenceSpec, write_sequence
 
@@ -153,7 +194,8 @@ def test_extra_roots_join_the_training_set(synth_root, tmp_path_factory, tmp_pat
     assert one["n_train_pairs"] + one["n_val_pairs"] == 2 * 59
     assert two["n_train_pairs"] + two["n_val_pairs"] == 4 * 59
     assert two["extra_roots"] == [str(other)] and two["settings"]["extra_roots"] == [str(other)]
-    assert "extra_roots" not in one["settings"]  # runs without extra data keep their old settings
+    # runs without the newer options keep their old settings
+    assert not {"extra_roots", "precision", "ema"} & set(one["settings"])
 
 
 def test_train_cli_extra_seeds_render_more_builtin_worlds(synth_root, tmp_path, monkeypatch, capsys):

@@ -91,13 +91,20 @@ class VONet(nn.Module):
         out, new_state = self._lstm(self.features(pair).unsqueeze(1), state)
         return self.decode(out[:, 0]), new_state
 
-    def forward(self, pairs: torch.Tensor, state: LSTMState | None = None) -> tuple[torch.Tensor, LSTMState]:
-        """(B, T, 6, H, W) -> xi (B, T, 6) and the final state (one LSTM call: training)."""
+    def forward(self, pairs: torch.Tensor, state: LSTMState | None = None,
+                encoder_dtype: torch.dtype | None = None) -> tuple[torch.Tensor, LSTMState]:
+        """(B, T, 6, H, W) -> xi (B, T, 6) and the final state (one LSTM call: training).
+
+        ``encoder_dtype`` (e.g. torch.bfloat16) runs the encoder and attention under autocast,
+        mixed-precision training; the LSTM and the head stay in float32, where the pose is read.
+        """
         b, t = pairs.shape[:2]
         flat = pairs.flatten(0, 1)
         if self.encoder.conv1[0].weight.is_contiguous(memory_format=torch.channels_last):
             flat = flat.contiguous(memory_format=torch.channels_last)
-        f = self.features(flat).view(b, t, -1)
+        with torch.autocast(flat.device.type, dtype=encoder_dtype or torch.bfloat16, enabled=encoder_dtype is not None):
+            f = self.features(flat)
+        f = f.to(pairs.dtype).view(b, t, -1)
         out, final = self._lstm(f, state)
         return self.decode(out), final
 

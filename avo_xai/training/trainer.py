@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
 from avo_xai._fs import atomic_file
 from avo_xai._progress import tqdm
@@ -53,14 +54,18 @@ class TrainSettings:
     init: str | None = None  # fine-tune: start from this checkpoint's weights
     skip: float = 0.0  # share of batches that take every other frame (faster motion, more variety)
     extra_roots: tuple[str, ...] = ()  # more KITTI roots whose train_seqs join the training set
+    precision: str = "fp32"  # "bf16": the encoder under bfloat16 autocast (AMX / AVX512-BF16 CPUs)
+    ema: float = 0.0  # decay per batch of an exponential moving average of the weights (0: none)
 
     def to_dict(self) -> dict:
         d = asdict(self)
         d["config"] = self.config.to_dict()
         d["train_seqs"] = list(self.train_seqs)
         d["extra_roots"] = list(self.extra_roots)
-        if not self.extra_roots:  # settings of runs from before the option compare equal
-            del d["extra_roots"]
+        # settings of runs from before these options compare equal
+        for key, default in (("extra_roots", []), ("precision", "fp32"), ("ema", 0.0)):
+            if d[key] == default:
+                del d[key]
         return d
 
 
@@ -79,6 +84,14 @@ class TrainResult:
 def state_path(out: Path) -> Path:
     """Where the resumable training state of ``out`` lives (weights, optimiser, counters)."""
     return out.with_name(out.name + ".state")
+
+
+def _encoder_dtype(precision: str) -> torch.dtype | None:
+    if precision == "fp32":
+        return None
+    if precision == "bf16":
+        return torch.bfloat16
+    raise AvoXaiError(f"unknown training precision {precision!r}; choose fp32 or bf16")
 
 
 def _validate(model: VONet, criterion: PaperLoss, data: list[SequenceData], batches) -> float:
@@ -128,6 +141,11 @@ def train(settings: TrainSettings, out: str | os.PathLike, resume: bool = False,
     # after the initial weights: the head works in units of this run's training targets
     model.set_target_statistics(torch.as_tensor(mean), torch.as_tensor(np.sqrt(np.diag(cov))))
     model.to(memory_format=torch.channels_last)  # about 1.5x faster convolutions on CPUs
+    encoder_dtype = _encoder_dtype(settings.precision)
+    # the weights that are validated and saved: the moving average where there is one
+    averaged = (AveragedModel(model, multi_avg_fn=get_ema_multi_avg_fn(settings.ema), use_buffers=True)
+                if settings.ema else None)
+    kept = averaged.module if averaged is not None else model
     criterion = PaperLoss(cov)
     opt = torch.optim.Adam(model.parameters(), lr=settings.lr)
     sched = (torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=settings.epochs, eta_min=0.05 * settings.lr)
@@ -142,6 +160,8 @@ def train(settings: TrainSettings, out: str | os.PathLike, resume: bool = False,
             raise AvoXaiError(f"{spath} was written with other settings; resume with the same options "
                               "or drop --resume")
         model.load_state_dict(state["model"])
+        if averaged is not None:
+            averaged.load_state_dict(state["ema"])
         opt.load_state_dict(state["optimizer"])
         if sched is not None and state.get("scheduler"):
             sched.load_state_dict(state["scheduler"])
@@ -170,7 +190,7 @@ def train(settings: TrainSettings, out: str | os.PathLike, resume: bool = False,
         for windows in bar:
             flip = flip_rng.random(len(windows)) < settings.flip
             pairs, T = make_batch(data, windows, flip if settings.flip > 0 else None)
-            xi, _ = model(pairs)
+            xi, _ = model(pairs, encoder_dtype=encoder_dtype)
             loss = criterion(xi, T).mean()
             if not torch.isfinite(loss):
                 raise NumericalError(f"training loss became {float(loss)} at epoch {epoch + 1}; lower --lr "
@@ -178,19 +198,21 @@ def train(settings: TrainSettings, out: str | os.PathLike, resume: bool = False,
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
+            if averaged is not None:
+                averaged.update_parameters(model)
             value = loss.item()
             running = value if running is None else 0.95 * running + 0.05 * value
             bar.set_postfix(loss=f"{running:.3f}")
         bar.close()
         if sched is not None:
             sched.step()
-        val = _validate(model, criterion, data, sampler.val_batches())
+        val = _validate(kept, criterion, data, sampler.val_batches())
         history.append({"epoch": epoch + 1, "train_loss": running, "val_loss": val,
                         "seconds": round(time.perf_counter() - t_start, 1)})
         improved = val < best
         if improved:
             best, best_epoch, since_best = val, epoch + 1, 0
-            save_checkpoint(out, model, mean, cov, provenance | {
+            save_checkpoint(out, kept, mean, cov, provenance | {
                 "epochs": epoch + 1, "best_epoch": best_epoch, "val_loss": best, "history": history})
         else:
             since_best += 1
@@ -199,6 +221,7 @@ def train(settings: TrainSettings, out: str | os.PathLike, resume: bool = False,
         with atomic_file(spath, "wb") as fh:
             torch.save({"settings": settings.to_dict(), "model": model.state_dict(), "optimizer": opt.state_dict(),
                         "scheduler": sched.state_dict() if sched is not None else None,
+                        "ema": averaged.state_dict() if averaged is not None else None,
                         "epoch": epoch + 1, "best": best, "best_epoch": best_epoch, "since_best": since_best,
                         "history": history, "torch_rng": torch.get_rng_state()}, fh)
         if since_best >= settings.patience:
