@@ -284,3 +284,20 @@ def test_loss_target_without_ground_truth_is_refused(tiny_checkpoints, kitti_min
     rc = _run_cli(["saliency", "--kitti-root", str(root), "--seq", "06", "--frames", "1:3", "--models",
                    str(tiny_checkpoints["avo"]), "--target", "loss", "--out", str(tmp_path / "o")])
     assert rc == 1 and "ground truth" in capsys.readouterr().err
+
+
+def test_completeness_warning_names_a_near_zero_output_gap():
+    from avo_xai.attribution.engine import completeness_warning
+    from avo_xai.attribution.result import FrameAttribution
+
+    def frame(t, fx, fb, delta):
+        z = np.zeros((3, 2, 2), np.float32)
+        return FrameAttribution(frame=t, prev=z, cur=z, f_input=fx, f_baseline=fb, delta=delta, steps=50)
+
+    good = [frame(t, 1.0, 0.7, 0.001) for t in range(5)]
+    assert completeness_warning("m", good, 0.05) is None
+    converged_badly = completeness_warning("m", good + [frame(9, 1.0, 0.7, 0.06)], 0.05)
+    assert "1 of 6 frames" in converged_badly and "frame 9" in converged_badly
+    assert "ill-conditioned" not in converged_badly and "raise --steps" in converged_badly
+    flat = completeness_warning("m", good + [frame(7, 0.826, 0.823, 0.002)], 0.05)
+    assert "frame 7" in flat and "ill-conditioned" in flat and "0.003" in flat

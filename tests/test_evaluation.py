@@ -17,7 +17,7 @@ from avo_xai.models.checkpoint import load_checkpoint
 from avo_xai.models.onnx_export import export_step, onnx_session
 
 #: what the shipped small models reach on built-in 07 (the issue's bar is 10 %; see the README)
-SHIPPED_T_REL_07 = 16.0
+SHIPPED_T_REL_07 = 12.0
 
 
 def test_onnx_step_agrees_with_torch(tiny_checkpoints, tmp_path):

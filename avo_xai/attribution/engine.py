@@ -177,13 +177,28 @@ class SequenceIG:
                         cache.put(self, stack, fa)
                 result.frames.append(fa)
         result.seconds = time.perf_counter() - t0
-        bad = [f.frame for f in result.frames if f.completeness > s.warn_above]
-        if bad:
-            worst = max(result.frames, key=lambda f: f.completeness)
-            warnings.warn(f"{self.name}: IG completeness above {s.warn_above:.0%} on {len(bad)} of "
-                          f"{len(result.frames)} frames (worst {worst.completeness:.1%} at frame {worst.frame}); "
-                          f"raise --steps or pass --tolerance", stacklevel=2)
+        message = completeness_warning(self.name, result.frames, s.warn_above)
+        if message:
+            warnings.warn(message, stacklevel=2)
         return result
+
+
+def completeness_warning(name: str, frames: list[FrameAttribution], warn_above: float) -> str | None:
+    """The warning for frames whose completeness exceeds ``warn_above`` (None if there are none).
+
+    Where F(x) - F(baseline) is near zero the relative error is ill-conditioned, and more steps
+    will not fix it; the message says so rather than send the user after a step count.
+    """
+    bad = [f for f in frames if f.completeness > warn_above]
+    if not bad:
+        return None
+    worst = max(bad, key=lambda f: f.completeness)
+    gap = worst.f_input - worst.f_baseline
+    typical = float(np.median([abs(f.f_input - f.f_baseline) for f in frames]))
+    flat = (f" there the baseline barely changes the output (F(x) - F(baseline) = {gap:.2g}, against a median "
+            f"of {typical:.2g}), so the relative error is ill-conditioned;" if abs(gap) < 0.1 * typical else "")
+    return (f"{name}: IG completeness above {warn_above:.0%} on {len(bad)} of {len(frames)} frames (worst "
+            f"{worst.completeness:.1%} at frame {worst.frame});{flat} raise --steps or pass --tolerance")
 
 
 def naive_attribution(model: VONet, prev, cur, state, target, baseline_prev, baseline_cur, steps: int,
