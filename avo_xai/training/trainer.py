@@ -112,6 +112,7 @@ def train(settings: TrainSettings, out: str | os.PathLike, resume: bool = False,
     """Train and write the best model (by validation loss) to ``out``."""
     out = Path(out)
     t_start = time.perf_counter()
+    encoder_dtype = _encoder_dtype(settings.precision)  # refuse a bad value before loading the data
     torch.set_num_threads(settings.threads or os.cpu_count() or 1)
     torch.manual_seed(settings.seed)
     size = tuple(settings.config.input_size)
@@ -141,7 +142,6 @@ def train(settings: TrainSettings, out: str | os.PathLike, resume: bool = False,
     # after the initial weights: the head works in units of this run's training targets
     model.set_target_statistics(torch.as_tensor(mean), torch.as_tensor(np.sqrt(np.diag(cov))))
     model.to(memory_format=torch.channels_last)  # about 1.5x faster convolutions on CPUs
-    encoder_dtype = _encoder_dtype(settings.precision)
     # the weights that are validated and saved: the moving average where there is one
     averaged = (AveragedModel(model, multi_avg_fn=get_ema_multi_avg_fn(settings.ema), use_buffers=True)
                 if settings.ema else None)
