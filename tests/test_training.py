@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 import torch
@@ -128,6 +130,16 @@ def test_training_writes_a_checkpoint_and_resumes(synth_root, tmp_path):
     other_split = TrainSettings(**{**tuned.__dict__, "seed": 5, "epochs": 1})
     with pytest.warns(UserWarning, match="another validation split"):
         train(other_split, tmp_path / "ft5.pt", progress=False)
+    # fine-tuning at another input size starts from the same weights; plain loading still refuses
+    larger = TrainSettings(**{**tuned.__dict__, "config": CONFIGS["tiny"].with_input_size((48, 160))})
+    train(larger, tmp_path / "ft48.pt", progress=False)
+    big = load_checkpoint(tmp_path / "ft48.pt")
+    assert big.config.input_size == (48, 160) and big.provenance["init"]["sha256"] == init["sha256"]
+    from avo_xai.models.checkpoint import load_into
+    from avo_xai.models.vonet import VONet
+
+    with pytest.raises(Exception, match="input 32x104"):
+        load_into(VONet("avo", CONFIGS["tiny"].with_input_size((48, 160))), load_checkpoint(out))
     wrong = TrainSettings(**{**settings.__dict__, "arch": "deepvo", "init": str(out)})
     with pytest.raises(Exception, match="avo"):
         train(wrong, tmp_path / "w.pt", progress=False)
@@ -177,6 +189,31 @@ def test_ema_training_validates_and_saves_the_averaged_weights(synth_root, tmp_p
         train(TrainSettings(**{**settings.__dict__, "precision": "fp8"}), tmp_path / "x.pt", progress=False)
 
 
+def test_bf16_on_a_cpu_without_native_bfloat16_warns_before_training(synth_root, tmp_path, monkeypatch):
+    from avo_xai.training import trainer
+
+    settings = TrainSettings(arch="deepvo", config=CONFIGS["tiny"], train_seqs=("00",), data_root=str(synth_root),
+                             data_label="unit-test synthetic", epochs=1, batch_size=4, min_len=1, max_len=2,
+                             lr=1e-3, seed=0, threads=1, precision="bf16")
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: False, raising=False)
+    monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: False, raising=False)
+    assert trainer.cpu_has_native_bf16() is False
+    with pytest.warns(UserWarning, match="AMX or AVX512-BF16"):
+        train(settings, tmp_path / "slow.pt", progress=False)
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: True, raising=False)
+    assert trainer.cpu_has_native_bf16() is True
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        train(settings, tmp_path / "fast.pt", progress=False)
+    assert not [w for w in caught if "AVX512-BF16" in str(w.message)]
+    fp32 = TrainSettings(**{**settings.__dict__, "precision": "fp32"})
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: False, raising=False)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        train(fp32, tmp_path / "plain.pt", progress=False)
+    assert not [w for w in caught if "AVX512-BF16" in str(w.message)]
+
+
 def test_extra_roots_join_the_training_set(synth_root, tmp_path_factory, tmp_path):
     from avo_xai.data.synthetic import SequenceSpec, write_sequence
 
@@ -220,13 +257,19 @@ def test_train_cli_extra_seeds_render_more_builtin_worlds(synth_root, tmp_path, 
     assert "does not combine with --kitti-root" in capsys.readouterr().err
 
 
-def test_train_cli_on_kitti_layout(synth_root, tmp_path, capsys):
+def test_train_cli_on_kitti_layout(synth_root, tmp_path, capsys, monkeypatch):
     from avo_xai.cli.main import main
 
+    # a CPU without hardware bfloat16: the CLI says so in one line and still trains
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: False, raising=False)
+    monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: False, raising=False)
     rc = main(["train", "--model", "deepvo", "--config", "tiny", "--kitti-root", str(synth_root), "--train-seqs",
                "00,01", "--epochs", "1", "--batch-size", "4", "--min-len", "2", "--max-len", "3", "--threads", "1",
-               "--out", str(tmp_path / "d.pt")])
-    assert rc == 0, capsys.readouterr().err
-    assert "trained deepvo/tiny" in capsys.readouterr().out
+               "--precision", "bf16", "--out", str(tmp_path / "d.pt")])
+    captured = capsys.readouterr()
+    assert rc == 0, captured.err
+    assert "trained deepvo/tiny" in captured.out
+    warned = [ln for ln in captured.err.splitlines() if "AVX512-BF16" in ln]
+    assert len(warned) == 1 and warned[0].startswith("avo-xai: warning: --precision bf16"), captured.err
     assert main(["train", "--model", "avo", "--config", "huge", "--out", str(tmp_path / "x.pt")]) == 1
     assert "unknown model configuration" in capsys.readouterr().err

@@ -5,6 +5,7 @@ from __future__ import annotations
 import importlib
 import os
 import sys
+import warnings
 
 os.environ.setdefault("MPLBACKEND", "Agg")  # the CLI only writes files; never open a window
 
@@ -49,8 +50,25 @@ def cli() -> None:
     """Explain learned visual odometry: saliency, loss traces, salient-category consistency."""
 
 
+_PACKAGE_DIR = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    """avo-xai's own warnings as one line like its errors; other libraries' as Python shows them."""
+    if os.path.abspath(filename).startswith(_PACKAGE_DIR + os.sep):
+        click.echo(f"avo-xai: warning: {message}", err=True)
+    else:
+        (file or sys.stderr).write(warnings.formatwarning(message, category, filename, lineno, line))
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point: run the CLI, turning :class:`AvoXaiError` into one line and exit code 1."""
+    with warnings.catch_warnings():
+        warnings.showwarning = _show_warning
+        return _run(argv)
+
+
+def _run(argv: list[str] | None) -> int:
     try:
         cli.main(args=argv, prog_name="avo-xai", standalone_mode=False)
     except AvoXaiError as err:

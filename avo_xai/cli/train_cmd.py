@@ -36,7 +36,8 @@ from avo_xai.cli._common import kitti_root_option, parse_seqs, resolve_data, spl
                    "generator seeds (comma-separated; built-in data only).")
 @click.option("--precision", type=click.Choice(["fp32", "bf16"]), default="fp32", show_default=True,
               help="bf16: the encoder under bfloat16 autocast (the LSTM, head and loss stay float32); "
-                   "1.9x faster steps measured on a CPU with AMX (benchmarks/train_bench.py).")
+                   "1.9x faster steps measured on a CPU with AMX, 13x slower on one without "
+                   "(AVX2 only; benchmarks/train_bench.py).")
 @click.option("--ema", type=click.FloatRange(0, 1, max_open=True), default=0.0, show_default=True,
               help="Validate and save an exponential moving average of the weights with this decay per "
                    "batch (e.g. 0.995; 0: the raw weights).")

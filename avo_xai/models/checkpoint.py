@@ -61,10 +61,14 @@ class Checkpoint:
         return model.eval()
 
 
-def load_into(model: VONet, ckpt: Checkpoint) -> None:
-    """Copy ``ckpt``'s weights into ``model``; another architecture or configuration is an error."""
+def load_into(model: VONet, ckpt: Checkpoint, any_input_size: bool = False) -> None:
+    """Copy ``ckpt``'s weights into ``model``; another architecture or configuration is an error.
+
+    ``any_input_size``: accept weights trained at another input size (the encoder is convolutional
+    and pooled globally, so the weights fit; fine-tuning at a new resolution starts this way)."""
     where = ckpt.path or "checkpoint"
-    if ckpt.arch != model.arch or ckpt.config != model.config:
+    config = ckpt.config.with_input_size(model.config.input_size) if any_input_size else ckpt.config
+    if ckpt.arch != model.arch or config != model.config:
         raise CheckpointError(
             f"{where} holds {ckpt.label} weights ({_describe(ckpt.config)}) but the model is "
             f"{model.arch}/{model.config.name} ({_describe(model.config)}); build the model from the "

@@ -94,6 +94,18 @@ def _encoder_dtype(precision: str) -> torch.dtype | None:
     raise AvoXaiError(f"unknown training precision {precision!r}; choose fp32 or bf16")
 
 
+def cpu_has_native_bf16() -> bool | None:
+    """Whether this CPU multiplies bfloat16 in hardware (AMX or AVX512-BF16); None when torch
+    cannot tell. Elsewhere autocast emulates bfloat16, and a training step got 13x slower
+    (AMD EPYC with AVX2 only, ``benchmarks/train_bench.py``)."""
+    # torch has no public probe for these; its private ones are used where they exist
+    probes = [getattr(torch.cpu, name, None) for name in ("_is_amx_tile_supported", "_is_avx512_bf16_supported")]
+    probes = [p for p in probes if callable(p)]
+    if not probes:
+        return None
+    return any(bool(p()) for p in probes)
+
+
 def _validate(model: VONet, criterion: PaperLoss, data: list[SequenceData], batches) -> float:
     model.eval()
     total, count = 0.0, 0
@@ -113,6 +125,10 @@ def train(settings: TrainSettings, out: str | os.PathLike, resume: bool = False,
     out = Path(out)
     t_start = time.perf_counter()
     encoder_dtype = _encoder_dtype(settings.precision)  # refuse a bad value before loading the data
+    if encoder_dtype is torch.bfloat16 and cpu_has_native_bf16() is False:
+        warnings.warn("--precision bf16 on a CPU without AMX or AVX512-BF16: autocast emulates bfloat16 "
+                      "there and training runs many times slower (13x measured); use --precision fp32",
+                      stacklevel=2)
     torch.set_num_threads(settings.threads or os.cpu_count() or 1)
     torch.manual_seed(settings.seed)
     size = tuple(settings.config.input_size)
@@ -128,7 +144,8 @@ def train(settings: TrainSettings, out: str | os.PathLike, resume: bool = False,
         from avo_xai.models.checkpoint import load_checkpoint, load_into
 
         init_ckpt = load_checkpoint(settings.init)
-        load_into(model, init_ckpt)  # another architecture or configuration is an error
+        # another architecture or configuration is an error; another input size is a fine-tune
+        load_into(model, init_ckpt, any_input_size=True)
         prov = init_ckpt.provenance
         before = prov.get("settings") or {}
         split = ("seed", "val_fraction", "train_seqs", "data_root", "extra_roots")
