@@ -115,3 +115,48 @@ def test_shipped_weights_reach_their_recorded_metric_on_builtin_07():
         t_rel = result.metrics_of(name, "07").t_rel_percent
         assert t_rel == pytest.approx(ckpt.provenance["metrics"]["07"]["t_rel_percent"], abs=0.05)
         assert t_rel <= SHIPPED_T_REL_07 and t_rel < 0.25 * zero
+
+
+def test_mirrored_evaluation_drives_the_mirror_image_sequence(tiny_checkpoints, kitti_mini, shared_data, tmp_path,
+                                                               capsys):
+    from avo_xai.data.poses import read_pose_file
+    from avo_xai.evaluation.evaluate import evaluate_models
+    from avo_xai.evaluation.metrics import evaluate_odometry
+    from avo_xai.geometry import mirror_poses, relative_poses, se3_exp, se3_log
+
+    # the KITTI metric is the same for a drive and its mirror image (real KITTI 04, a drifting estimate)
+    gt = read_pose_file(shared_data / "kitti_gt_poses" / "04.txt").poses
+    rel = relative_poses(gt)
+    drift = se3_exp(np.tile([0.01, 0.0, -0.02, 0.0, 0.002, 0.0], (len(rel), 1)))
+    poses = [gt[0]]
+    for step in rel @ drift:
+        poses.append(poses[-1] @ step)
+    est = np.stack(poses)
+    plain, mirrored = evaluate_odometry(gt, est), evaluate_odometry(mirror_poses(gt), mirror_poses(est))
+    assert plain.t_rel_percent > 1.0
+    assert mirrored.t_rel_percent == pytest.approx(plain.t_rel_percent, rel=1e-9)
+    assert mirrored.r_rel_deg_per_100m == pytest.approx(plain.r_rel_deg_per_100m, rel=1e-9)
+    # mirrored motion: lateral translation and yaw / roll change sign (as training's --flip)
+    xi, xi_m = se3_log(rel), se3_log(relative_poses(mirror_poses(gt)))
+    assert np.allclose(xi_m, xi * [-1, 1, 1, 1, -1, -1], atol=1e-9)
+
+    ckpt = load_checkpoint(tiny_checkpoints["deepvo"])
+    model = ckpt.build_model()
+    result = evaluate_models({"d": (model, ckpt)}, kitti_mini, ["06"], mirror=True, progress=False)
+    seq_gt = KittiOdometry(kitti_mini).sequence("06").poses
+    assert np.allclose(result.ground_truth["06-mirrored"], mirror_poses(seq_gt))
+    stack = FrameStack.load(KittiOdometry(kitti_mini).sequence("06"), range(51), ckpt.input_size, progress=False)
+    assert torch.equal(stack.mirrored().pairs(1, 4), stack.pairs(1, 4).flip(-1))
+    flipped = predict_sequence(model, stack.mirrored(), "torch", start_pose=mirror_poses(seq_gt)[0], progress=False)
+    got = result.predictions[("d", "06-mirrored")]
+    assert got.seq == "06-mirrored" and np.allclose(got.xi, flipped.xi, atol=1e-6)
+    assert not np.allclose(got.xi, result.predictions[("d", "06")].xi, atol=1e-3)
+    zero = {r.seq: r.metrics.ate_rmse_m for r in result.records if r.model == "zero-motion"}
+    assert zero["06-mirrored"] == pytest.approx(zero["06"], rel=1e-9)
+
+    out = tmp_path / "ev"
+    assert main(["evaluate", "--seq", "06", "--models", str(tiny_checkpoints["avo"]), "--kitti-root", str(kitti_mini),
+                 "--mirror", "--out", str(out)]) == 0, capsys.readouterr().err
+    seqs = {r["seq"] for r in json.loads((out / "metrics.json").read_text())}
+    assert seqs == {"06", "06-mirrored"}
+    assert (out / "gt" / "06-mirrored.txt").is_file() and (out / "trajectory_06-mirrored.png").is_file()

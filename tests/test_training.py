@@ -166,6 +166,7 @@ def test_bf16_encoder_autocast_keeps_the_pose_in_float32():
     assert float((low.float() - feats).norm() / feats.norm()) < 0.02
 
 
+@pytest.mark.filterwarnings("ignore:--precision bf16 on a CPU without")  # the warning has its own test
 def test_ema_training_validates_and_saves_the_averaged_weights(synth_root, tmp_path):
     settings = TrainSettings(arch="deepvo", config=CONFIGS["tiny"], train_seqs=("00", "01"), data_root=str(synth_root),
                              data_label="unit-test synthetic", epochs=1, batch_size=4, min_len=1, max_len=2,

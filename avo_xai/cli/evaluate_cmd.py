@@ -21,8 +21,11 @@ from avo_xai.cli._common import (
 @kitti_root_option
 @click.option("--camera", default=None, help="Camera folder (default: image_2 if present, else image_0).")
 @click.option("--backend", type=click.Choice(["torch", "onnxruntime"]), default="onnxruntime", show_default=True)
+@click.option("--mirror", is_flag=True,
+              help="Also evaluate every sequence mirrored left-right (frames and poses), as <seq>-mirrored: "
+                   "a second drive of the same difficulty, to see how much one sequence's t_rel is chance.")
 @click.option("--out", required=True, type=click.Path(file_okay=False, path_type=Path))
-def evaluate(seqs, models, kitti_root, camera, backend, out) -> None:
+def evaluate(seqs, models, kitti_root, camera, backend, mirror, out) -> None:
     """Trajectories as KITTI pose files, metrics.json, a Table-1 comparison and report.html."""
     from avo_xai.evaluation.bundle import write_evaluation
     from avo_xai.evaluation.evaluate import evaluate_models
@@ -36,7 +39,8 @@ def evaluate(seqs, models, kitti_root, camera, backend, out) -> None:
         loaded[zoo.display_name(spec, ckpt)] = (model, ckpt)
     source = resolve_data(kitti_root, seq_ids)
     onnx = {n: cached_onnx(m, c) for n, (m, c) in loaded.items()} if backend == "onnxruntime" else None
-    result = evaluate_models(loaded, source.root, seq_ids, backend=backend, onnx_paths=onnx, camera=camera)
+    result = evaluate_models(loaded, source.root, seq_ids, backend=backend, onnx_paths=onnx, camera=camera,
+                             mirror=mirror)
     write_evaluation(result, out, source)
     click.echo(result.table1().to_string())
     for r in result.records:

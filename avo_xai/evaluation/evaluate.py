@@ -3,7 +3,7 @@ a Table-1-style comparison, and a zero-motion baseline beside the models."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -11,12 +11,18 @@ import pandas as pd
 
 from avo_xai.data.kitti import KittiOdometry
 from avo_xai.evaluation.metrics import OdometryMetrics, evaluate_odometry
+from avo_xai.geometry import mirror_poses
 from avo_xai.inference.frames import FrameStack
 from avo_xai.inference.runner import SequencePrediction, predict_sequence
 from avo_xai.models.checkpoint import Checkpoint
 from avo_xai.models.vonet import VONet
 
 ZERO_MOTION = "zero-motion"
+MIRRORED = "-mirrored"  # suffix of a mirror-image sequence's id
+
+
+def mirrored_id(seq: str) -> str:
+    return f"{seq}{MIRRORED}"
 
 
 @dataclass
@@ -69,28 +75,36 @@ class EvaluationResult:
 
 def evaluate_models(models: dict[str, tuple[VONet, Checkpoint]], root: Path, seqs: list[str],
                     backend: str = "torch", onnx_paths: dict[str, Path] | None = None,
-                    camera: str | None = None, zero_motion: bool = True, progress: bool = True) -> EvaluationResult:
-    """Run every model over every sequence (from the first ground-truth pose when there is one)."""
+                    camera: str | None = None, zero_motion: bool = True, progress: bool = True,
+                    mirror: bool = False) -> EvaluationResult:
+    """Run every model over every sequence (from the first ground-truth pose when there is one).
+
+    ``mirror``: also run each sequence with ground truth mirrored left-right (frames and poses,
+    :func:`~avo_xai.geometry.mirror_poses`), recorded as ``<seq>-mirrored``: a second test drive
+    of the same difficulty, which shows how much one sequence's t_rel owes to chance."""
     dataset = KittiOdometry(root)
     records, preds, gts = [], {}, {}
     for seq in seqs:
         sequence = dataset.sequence(seq, camera=camera)
         gt = sequence.poses if sequence.has_ground_truth else None
-        gts[seq] = gt
+        views = [(seq, gt, False)] + ([(mirrored_id(seq), mirror_poses(gt), True)] if mirror and gt is not None
+                                      else [])
         frames = range(sequence.n_frames)
         stacks: dict[tuple[int, int], FrameStack] = {}
-        for name, (model, ckpt) in models.items():
-            size = tuple(ckpt.input_size)
-            if size not in stacks:
-                stacks[size] = FrameStack.load(sequence, frames, size, progress)
-            pred = predict_sequence(model, stacks[size], backend=backend,
-                                    onnx_path=(onnx_paths or {}).get(name),
-                                    start_pose=gt[0] if gt is not None else None, progress=progress)
-            preds[(name, seq)] = pred
-            records.append(_record(name, seq, gt, pred.poses, sequence.ground_truth_note))
-        if zero_motion and gt is not None:
-            still = np.repeat(gt[:1], len(gt), axis=0)
-            records.append(_record(ZERO_MOTION, seq, gt, still, ""))
+        for seq_id, truth, flipped in views:
+            gts[seq_id] = truth
+            for name, (model, ckpt) in models.items():
+                size = tuple(ckpt.input_size)
+                if size not in stacks:
+                    stacks[size] = FrameStack.load(sequence, frames, size, progress)
+                stack = stacks[size].mirrored() if flipped else stacks[size]
+                pred = predict_sequence(model, stack, backend=backend, onnx_path=(onnx_paths or {}).get(name),
+                                        start_pose=truth[0] if truth is not None else None, progress=progress)
+                preds[(name, seq_id)] = pred = replace(pred, seq=seq_id)
+                records.append(_record(name, seq_id, truth, pred.poses, sequence.ground_truth_note))
+            if zero_motion and truth is not None:
+                still = np.repeat(truth[:1], len(truth), axis=0)
+                records.append(_record(ZERO_MOTION, seq_id, truth, still, ""))
     return EvaluationResult(records=records, predictions=preds, ground_truth=gts,
                             checkpoints={n: c for n, (_, c) in models.items()}, backend=backend)
 

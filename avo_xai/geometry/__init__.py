@@ -15,6 +15,7 @@ from avo_xai.geometry.se3 import (
 from avo_xai.geometry.trajectory import (
                                   integrate_increments,
                                   integrate_xi,
+                                  mirror_poses,
                                   relative_poses,
                                   targets_from_poses,
 )
@@ -22,6 +23,7 @@ from avo_xai.geometry.trajectory import (
 __all__ = [
                                   "integrate_increments",
                                   "integrate_xi",
+                                  "mirror_poses",
                                   "relative_poses",
                                   "rotation_angle",
                                   "se3_adjoint",

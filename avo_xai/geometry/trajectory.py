@@ -68,3 +68,16 @@ def integrate_xi(xi: ArrayT, start: ArrayT | None = None) -> ArrayT:
 
 
 __all__ = ["integrate_increments", "integrate_xi", "relative_poses", "targets_from_poses"]
+
+
+@array_api
+def mirror_poses(poses: ArrayT) -> ArrayT:
+    """(..., 4, 4) poses or increments of the left-right mirror-image drive: M P M with
+    M = diag(-1, 1, 1, 1), the camera's x axis flipped. It is what mirroring every frame about
+    the vertical image axis shows (exactly so when the principal point is at the image centre);
+    a twist maps as xi * (-1, 1, 1, 1, -1, -1)."""
+    _check_shape(poses, (4, 4), "poses")
+    m = torch.ones(4, dtype=poses.dtype, device=poses.device)
+    m[0] = -1
+    return poses * m[:, None] * m[None, :]
+

@@ -31,6 +31,12 @@ class FrameStack:
             data[k] = resize_rgb(sequence.load_rgb(i), (h, w)).transpose(2, 0, 1)
         return cls(sequence=sequence, frames=frames, size=(h, w), data=data)
 
+    def mirrored(self) -> FrameStack:
+        """The frames mirrored left-right: the drive through the mirror-image world (see
+        :func:`avo_xai.geometry.mirror_poses`)."""
+        return FrameStack(sequence=self.sequence, frames=self.frames, size=self.size,
+                          data=np.ascontiguousarray(self.data[..., ::-1]))
+
     def pairs(self, start: int, stop: int) -> torch.Tensor:
         """Network input (stop-start, 6, H, W) for pairs ending at local frames start..stop-1
         (local frame k >= 1 pairs with k-1)."""

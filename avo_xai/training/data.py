@@ -13,11 +13,7 @@ from avo_xai._progress import tqdm
 from avo_xai.data.frames import resize_rgb
 from avo_xai.data.kitti import KittiOdometry
 from avo_xai.errors import DataError
-from avo_xai.geometry import relative_poses, se3_log
-
-#: mirroring both frames about the vertical image axis: T -> M T M with M = diag(-1, 1, 1, 1),
-#: that is xi = (rho, phi) -> xi * (-1, 1, 1, 1, -1, -1)
-_MIRROR = torch.diag(torch.tensor([-1.0, 1.0, 1.0, 1.0]))
+from avo_xai.geometry import mirror_poses, relative_poses, se3_log
 
 
 @dataclass
@@ -140,7 +136,7 @@ def make_batch(data: list[SequenceData], windows: list[Window], flip: np.ndarray
             T = torch.stack([torch.linalg.multi_dot(list(step)) for step in T])
         if flip is not None and flip[k]:
             p = p.flip(-1)
-            T = _MIRROR @ T @ _MIRROR
+            T = mirror_poses(T)  # both frames mirrored about the vertical image axis
         pairs.append(p)
         targets.append(T)
     return torch.stack(pairs), torch.stack(targets)
