@@ -150,6 +150,8 @@ def test_mirrored_evaluation_drives_the_mirror_image_sequence(tiny_checkpoints, 
     flipped = predict_sequence(model, stack.mirrored(), "torch", start_pose=mirror_poses(seq_gt)[0], progress=False)
     got = result.predictions[("d", "06-mirrored")]
     assert got.seq == "06-mirrored" and np.allclose(got.xi, flipped.xi, atol=1e-6)
+    table = result.table1()
+    assert list(table.index) == ["06", "06-mirrored", "mean (as recorded)", "mean (mirrored)", "mean"]
     assert not np.allclose(got.xi, result.predictions[("d", "06")].xi, atol=1e-3)
     zero = {r.seq: r.metrics.ate_rmse_m for r in result.records if r.model == "zero-motion"}
     assert zero["06-mirrored"] == pytest.approx(zero["06"], rel=1e-9)

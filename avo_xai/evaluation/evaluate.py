@@ -61,8 +61,16 @@ class EvaluationResult:
         cells = t.copy().astype(object)
         for c in t.columns:
             cells[c] = [f"{a:.2f} / {b:.3f}" if pd.notna(a) else "n/a" for a, b in zip(t[c], r[c])]
-        mean = {c: (f"{t[c].mean():.2f} / {r[c].mean():.3f}" if t[c].notna().any() else "n/a") for c in t.columns}
-        cells.loc["mean"] = mean
+        def mean_row(rows) -> dict:
+            tt, rr = t.loc[rows], r.loc[rows]
+            return {c: (f"{tt[c].mean():.2f} / {rr[c].mean():.3f}" if tt[c].notna().any() else "n/a")
+                    for c in t.columns}
+
+        flipped = [s for s in t.index if str(s).endswith(MIRRORED)]
+        if flipped:  # each drive's mean apart, then both together
+            cells.loc["mean (as recorded)"] = mean_row([s for s in t.index if s not in flipped])
+            cells.loc["mean (mirrored)"] = mean_row(flipped)
+        cells.loc["mean"] = mean_row(list(t.index))
         cells.index.name = "seq"
         return cells
 
