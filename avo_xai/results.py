@@ -5,6 +5,7 @@ compare or assemble it without recomputing."""
 from __future__ import annotations
 
 import json
+import os
 import platform
 import sys
 import time
@@ -29,6 +30,25 @@ def package_versions() -> dict[str, str]:
     return out
 
 
+def machine_info() -> dict:
+    """What the timings in a result depend on: CPU model, cores, OS, and whether the CPU has
+    hardware bfloat16 (``avo-xai train --precision bf16`` pays off only there)."""
+    cpu = platform.processor() or "unknown"
+    try:  # Linux names the model here; platform.processor() is often empty or just the ISA
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    info = {"cpu": cpu, "cores": os.cpu_count(), "platform": platform.platform()}
+    if "torch" in sys.modules:  # never import torch just for this
+        from avo_xai.training.trainer import cpu_has_native_bf16
+
+        info["hardware_bf16"] = cpu_has_native_bf16()
+    return info
+
+
 def build_manifest(kind: str, parameters: dict, checkpoints: dict[str, dict] | None = None,
                    data: dict | None = None, extra: dict | None = None) -> dict:
     """The manifest of a result folder of ``kind`` (saliency, loss, consistency, evaluate, ...)."""
@@ -37,6 +57,7 @@ def build_manifest(kind: str, parameters: dict, checkpoints: dict[str, dict] | N
         "command": " ".join(["avo-xai"] + sys.argv[1:]) if sys.argv and "avo-xai" in sys.argv[0] else " ".join(sys.argv),
         "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         "versions": package_versions(),
+        "machine": machine_info(),
         "parameters": parameters,
         "checkpoints": checkpoints or {},
         "data": data or {},

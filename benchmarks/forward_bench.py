@@ -20,6 +20,7 @@ import torch
 
 from avo_xai.models import CONFIGS, VONet
 from avo_xai.models.onnx_export import export_step, onnx_session
+from avo_xai.results import machine_info
 
 
 def _time(fn, repeats: int) -> tuple[float, float]:
@@ -72,7 +73,7 @@ def main() -> None:
             "torch_eager_ms": round(t_torch, 2), "torch_eager_p90_ms": round(p90_torch, 2),
             "onnxruntime_ms": round(t_ort, 2), "onnxruntime_p90_ms": round(p90_ort, 2),
             "speedup": round(ratio, 2), "target_speedup": 1.8, "max_abs_difference": err,
-            "torch": torch.__version__}
+            "torch": torch.__version__, "machine": machine_info()}
     print(f"{args.arch}/{args.config} at {h}x{w}, {args.threads} threads, one step (pair, h, c) -> (xi, h, c)")
     print(f"  torch eager   {t_torch:8.1f} ms  (p90 {p90_torch:.1f})")
     print(f"  onnxruntime   {t_ort:8.1f} ms  (p90 {p90_ort:.1f})")

@@ -23,20 +23,8 @@ import torch
 from avo_xai.geometry import se3_exp
 from avo_xai.models import CONFIGS, VONet
 from avo_xai.training.loss import PaperLoss
-from avo_xai.training.trainer import cpu_has_native_bf16
+from avo_xai.results import machine_info
 
-
-def _cpu_name() -> str:
-    """The CPU model, since bf16 pays off only on some (Linux: /proc/cpuinfo)."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    import platform
-
-    return platform.processor() or "unknown"
 
 
 def main() -> None:
@@ -81,7 +69,7 @@ def main() -> None:
     result = {
         "config": args.config, "arch": args.arch, "threads": args.threads, "batch": [args.batch_size, args.window],
         "input_size": list(config.input_size), "torch": torch.__version__,
-        "cpu": _cpu_name(), "native_bf16": cpu_has_native_bf16(),
+        "machine": machine_info(),
         "ms_per_step": {k: round(v * 1e3, 1) for k, v in best.items()},
         "ms_per_step_median": {k: round(float(np.median(v)) * 1e3, 1) for k, v in times.items()},
         "pairs_per_s": {k: round(n_pairs / v, 1) for k, v in best.items()},
@@ -91,8 +79,8 @@ def main() -> None:
           f"{args.window} pairs, {args.threads} thread(s), best of {args.repeats}")
     for k in variants:
         print(f"  {k}: {result['ms_per_step'][k]:8.1f} ms a step  ({result['pairs_per_s'][k]:.0f} pairs/s)")
-    print(f"  bf16 speed-up: {result['speedup_bf16']:.2f}x  ({result['cpu']}, hardware bfloat16: "
-          f"{result['native_bf16']})")
+    print(f"  bf16 speed-up: {result['speedup_bf16']:.2f}x  ({result['machine']['cpu']}, hardware bfloat16: "
+          f"{result['machine']['hardware_bf16']})")
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
     Path(args.json).write_text(json.dumps(result, indent=1))
 

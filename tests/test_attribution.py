@@ -243,6 +243,7 @@ def test_saliency_cli_on_kitti_mini(tiny_checkpoints, kitti_mini, tmp_path, caps
     assert rc == 0, capsys.readouterr().err
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["kind"] == "saliency" and manifest["parameters"]["baseline"] == "black"
+    assert manifest["machine"]["cores"] >= 1 and manifest["machine"]["cpu"]
     assert set(manifest["checkpoints"]) == {"avo:avo-tiny", "deepvo:deepvo-tiny"}
     assert all(len(c["sha256"]) == 64 for c in manifest["checkpoints"].values())
     assert manifest["data"]["native_size"] == [370, 1226]
