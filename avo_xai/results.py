@@ -13,6 +13,7 @@ from importlib import metadata
 from pathlib import Path
 
 from avo_xai import __version__
+from avo_xai._hardware import cpu_has_native_bf16, cpu_name
 from avo_xai.errors import ResultError
 
 MANIFEST = "manifest.json"
@@ -33,18 +34,8 @@ def package_versions() -> dict[str, str]:
 def machine_info() -> dict:
     """What the timings in a result depend on: CPU model, cores, OS, and whether the CPU has
     hardware bfloat16 (``avo-xai train --precision bf16`` pays off only there)."""
-    cpu = platform.processor() or "unknown"
-    try:  # Linux names the model here; platform.processor() is often empty or just the ISA
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    info = {"cpu": cpu, "cores": os.cpu_count(), "platform": platform.platform()}
+    info = {"cpu": cpu_name(), "cores": os.cpu_count(), "platform": platform.platform()}
     if "torch" in sys.modules:  # never import torch just for this
-        from avo_xai.training.trainer import cpu_has_native_bf16
-
         info["hardware_bf16"] = cpu_has_native_bf16()
     return info
 

@@ -98,14 +98,16 @@ def evaluate_models(models: dict[str, tuple[VONet, Checkpoint]], root: Path, seq
         views = [(seq, gt, False)] + ([(mirrored_id(seq), mirror_poses(gt), True)] if mirror and gt is not None
                                       else [])
         frames = range(sequence.n_frames)
-        stacks: dict[tuple[int, int], FrameStack] = {}
+        stacks: dict[tuple[tuple[int, int], bool], FrameStack] = {}  # (input size, mirrored)
         for seq_id, truth, flipped in views:
             gts[seq_id] = truth
             for name, (model, ckpt) in models.items():
                 size = tuple(ckpt.input_size)
-                if size not in stacks:
-                    stacks[size] = FrameStack.load(sequence, frames, size, progress)
-                stack = stacks[size].mirrored() if flipped else stacks[size]
+                if (size, False) not in stacks:
+                    stacks[(size, False)] = FrameStack.load(sequence, frames, size, progress)
+                if flipped and (size, True) not in stacks:
+                    stacks[(size, True)] = stacks[(size, False)].mirrored()
+                stack = stacks[(size, flipped)]
                 pred = predict_sequence(model, stack, backend=backend, onnx_path=(onnx_paths or {}).get(name),
                                         start_pose=truth[0] if truth is not None else None, progress=progress)
                 preds[(name, seq_id)] = pred = replace(pred, seq=seq_id)

@@ -67,9 +67,6 @@ def integrate_xi(xi: ArrayT, start: ArrayT | None = None) -> ArrayT:
     return integrate_increments(se3_exp(xi), start)
 
 
-__all__ = ["integrate_increments", "integrate_xi", "relative_poses", "targets_from_poses"]
-
-
 @array_api
 def mirror_poses(poses: ArrayT) -> ArrayT:
     """(..., 4, 4) poses or increments of the left-right mirror-image drive: M P M with
@@ -81,3 +78,5 @@ def mirror_poses(poses: ArrayT) -> ArrayT:
     m[0] = -1
     return poses * m[:, None] * m[None, :]
 
+
+__all__ = ["integrate_increments", "integrate_xi", "mirror_poses", "relative_poses", "targets_from_poses"]

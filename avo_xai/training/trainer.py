@@ -15,6 +15,7 @@ import torch
 from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
 from avo_xai._fs import atomic_file
+from avo_xai._hardware import cpu_has_native_bf16
 from avo_xai._progress import tqdm
 from avo_xai.errors import AvoXaiError, NumericalError
 from avo_xai.models.checkpoint import save_checkpoint
@@ -92,18 +93,6 @@ def _encoder_dtype(precision: str) -> torch.dtype | None:
     if precision == "bf16":
         return torch.bfloat16
     raise AvoXaiError(f"unknown training precision {precision!r}; choose fp32 or bf16")
-
-
-def cpu_has_native_bf16() -> bool | None:
-    """Whether this CPU multiplies bfloat16 in hardware (AMX or AVX512-BF16); None when torch
-    cannot tell. Elsewhere autocast emulates bfloat16, and a training step got 13x slower
-    (AMD EPYC with AVX2 only, ``benchmarks/train_bench.py``)."""
-    # torch has no public probe for these; its private ones are used where they exist
-    probes = [getattr(torch.cpu, name, None) for name in ("_is_amx_tile_supported", "_is_avx512_bf16_supported")]
-    probes = [p for p in probes if callable(p)]
-    if not probes:
-        return None
-    return any(bool(p()) for p in probes)
 
 
 def _validate(model: VONet, criterion: PaperLoss, data: list[SequenceData], batches) -> float:
