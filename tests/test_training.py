@@ -12,7 +12,7 @@ from avo_xai.geometry import se3_exp, se3_log
 from avo_xai.models.checkpoint import load_checkpoint
 from avo_xai.models.config import CONFIGS
 from avo_xai.training.data import WindowSampler, load_sequence_data, make_batch
-from avo_xai.training.loss import PaperLoss, geodesic_residual, target_statistics
+from avo_xai.training.loss import LearnedAxisWeights, PaperLoss, geodesic_residual, target_statistics
 from avo_xai.training.trainer import TrainSettings, state_path, train
 
 
@@ -40,6 +40,28 @@ def test_loss_is_the_papers_quadratic_form():
     expected = 0.5 * torch.einsum("bi,ij,bj->b", g, torch.as_tensor(np.linalg.inv(cov)), g)
     assert torch.allclose(crit(xi, T_star), expected, rtol=1e-5)
     assert torch.allclose(geodesic_residual(xi, T_star), g, atol=1e-9)
+
+
+def test_learned_axis_weights_start_as_the_papers_loss_and_settle_at_the_residual_spread():
+    rng = np.random.default_rng(1)
+    target_std = np.array([0.01, 0.01, 0.4, 0.002, 0.02, 0.002])
+    mean, cov = target_statistics(rng.normal(scale=target_std, size=(500, 6)))
+    T_star = torch.as_tensor(se3_exp(rng.normal(scale=target_std, size=(400, 6))))
+    # a model that misses sway by its whole spread but yaw by a tenth of it
+    miss = np.array([1.0, 1.0, 0.2, 0.5, 0.1, 0.8]) * np.sqrt(np.diag(cov))
+    g = torch.as_tensor(rng.normal(scale=miss, size=(400, 6)))
+    xi = torch.as_tensor(se3_log(se3_exp(g) @ T_star.numpy()))
+    learned, paper = LearnedAxisWeights(cov).double(), PaperLoss(cov).double()
+    assert torch.allclose(learned(xi, T_star), paper(xi, T_star), rtol=1e-5)  # s = 0: the paper's loss
+    opt = torch.optim.Adam(learned.parameters(), lr=0.05)
+    for _ in range(600):
+        opt.zero_grad()
+        learned(xi, T_star).mean().backward()
+        opt.step()
+    # the optimum of the likelihood is the residual's spread per whitened axis
+    assert np.allclose(learned.axis_scales(), [1.0, 1.0, 0.2, 0.5, 0.1, 0.8], rtol=0.12, atol=0.02)
+    weights = torch.exp(-learned.log_var.detach())
+    assert weights[4] > 50 * weights[0]  # yaw now outweighs sway, per unit of whitened error
 
 
 def test_window_sampler_holds_out_validation_blocks():
@@ -146,6 +168,31 @@ def test_training_writes_a_checkpoint_and_resumes(synth_root, tmp_path):
     # the seed makes the run reproducible
     again = train(settings, tmp_path / "n.pt", progress=False)
     assert again.history[0]["val_loss"] == pytest.approx(first.history[0]["val_loss"], rel=1e-6)
+
+
+def test_learned_loss_weighting_trains_resumes_and_reports_the_papers_loss(synth_root, tmp_path):
+    settings = TrainSettings(arch="deepvo", config=CONFIGS["tiny"], train_seqs=("00",), data_root=str(synth_root),
+                             data_label="unit-test synthetic", epochs=1, batch_size=4, min_len=1, max_len=2,
+                             lr=1e-3, seed=0, threads=1, loss_weighting="learned")
+    out = tmp_path / "lw.pt"
+    first = train(settings, out, progress=False)
+    h = first.history[0]
+    assert np.isfinite(h["val_paper_loss"]) and h["val_paper_loss"] != h["val_loss"]
+    assert len(h["axis_scales"]) == 6 and h["axis_scales"] != [1.0] * 6  # the variances moved
+    assert load_checkpoint(out).provenance["settings"]["loss_weighting"] == "learned"
+    state = torch.load(state_path(out), weights_only=False)
+    assert torch.equal(torch.exp(0.5 * state["criterion"]["log_var"]).round(decimals=5),
+                       torch.tensor(h["axis_scales"]))
+    state["settings"]["epochs"] = 2
+    torch.save(state, state_path(out))
+    second = train(TrainSettings(**{**settings.__dict__, "epochs": 2}), out, resume=True, progress=False)
+    assert [e["epoch"] for e in second.history] == [1, 2] and second.history[1]["axis_scales"] != h["axis_scales"]
+    # the paper's weighting keeps its old settings record (and no extra history fields)
+    plain = train(TrainSettings(**{**settings.__dict__, "loss_weighting": "paper"}), tmp_path / "p.pt", progress=False)
+    assert "loss_weighting" not in load_checkpoint(tmp_path / "p.pt").provenance["settings"]
+    assert "val_paper_loss" not in plain.history[0]
+    with pytest.raises(Exception, match="unknown loss weighting"):
+        train(TrainSettings(**{**settings.__dict__, "loss_weighting": "l1"}), tmp_path / "x.pt", progress=False)
 
 
 def test_bf16_encoder_autocast_keeps_the_pose_in_float32():

@@ -1,4 +1,5 @@
-"""``avo-xai train``: train AVO or DeepVO with the paper's loss on the built-in data or KITTI."""
+"""``avo-xai train``: train AVO or DeepVO with the paper's loss (or it with learned axis weights) on the
+built-in data or KITTI."""
 
 from __future__ import annotations
 
@@ -41,6 +42,10 @@ from avo_xai.cli._common import kitti_root_option, parse_seqs, resolve_data, spl
 @click.option("--ema", type=click.FloatRange(0, 1, max_open=True), default=0.0, show_default=True,
               help="Validate and save an exponential moving average of the weights with this decay per "
                    "batch (e.g. 0.995; 0: the raw weights).")
+@click.option("--loss-weighting", type=click.Choice(["paper", "learned"]), default="paper", show_default=True,
+              help="learned: the paper's loss with a learned precision per axis (Kendall and Cipolla's "
+                   "homoscedastic weighting), so that unreadable road vibration stops outweighing yaw and "
+                   "speed; validation also reports the paper's loss.")
 @click.option("--input-size", default=None, help="HEIGHTxWIDTH fed to the network (default: the config's).")
 @click.option("--eval-seqs", default=None, help="After training, evaluate on these sequences and record the metrics.")
 @click.option("--seed", type=int, default=0, show_default=True)
@@ -50,7 +55,7 @@ from avo_xai.cli._common import kitti_root_option, parse_seqs, resolve_data, spl
 @click.option("--out", required=True, type=click.Path(dir_okay=False, path_type=Path), help="Checkpoint to write.")
 def train(arch, config_name, kitti_root, train_seqs, camera, epochs, batch_size, min_len, max_len, len_warmup, lr,
           lr_decay, threads, patience, flip, extra_seeds, input_size, eval_seqs, seed, init, skip, precision,
-          ema, resume, out) -> None:
+          ema, loss_weighting, resume, out) -> None:
     """Train a VO model (Adam, random sub-sequences, early stopping on 5 % held-out data)."""
     from avo_xai.cli.synth_cmd import parse_size
     from avo_xai.errors import AvoXaiError
@@ -84,7 +89,8 @@ def train(arch, config_name, kitti_root, train_seqs, camera, epochs, batch_size,
                              data_label=label, extra_roots=extra_roots, camera=camera, epochs=epochs, batch_size=batch_size,
                              min_len=min_len, max_len=max_len, lr=lr, patience=patience, flip=flip, seed=seed,
                              lr_decay=lr_decay, threads=threads, len_warmup=len_warmup,
-                             init=str(init) if init else None, skip=skip, precision=precision, ema=ema)
+                             init=str(init) if init else None, skip=skip, precision=precision, ema=ema,
+                             loss_weighting=loss_weighting)
     result = run_training(settings, out, resume=resume)
     click.echo(f"trained {arch}/{config.name}: {result.epochs_run} epochs in {result.seconds / 60:.1f} min, "
                f"best validation loss {result.best_val_loss:.4f} at epoch {result.best_epoch}"

@@ -27,7 +27,7 @@ from avo_xai.training.data import (
     load_sequence_data,
     make_batch,
 )
-from avo_xai.training.loss import PaperLoss, target_statistics
+from avo_xai.training.loss import PaperLoss, target_statistics, training_criterion
 
 
 @dataclass
@@ -57,6 +57,7 @@ class TrainSettings:
     extra_roots: tuple[str, ...] = ()  # more KITTI roots whose train_seqs join the training set
     precision: str = "fp32"  # "bf16": the encoder under bfloat16 autocast (AMX / AVX512-BF16 CPUs)
     ema: float = 0.0  # decay per batch of an exponential moving average of the weights (0: none)
+    loss_weighting: str = "paper"  # "learned": the paper's loss with learned axis precisions
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -64,7 +65,7 @@ class TrainSettings:
         d["train_seqs"] = list(self.train_seqs)
         d["extra_roots"] = list(self.extra_roots)
         # settings of runs from before these options compare equal
-        for key, default in (("extra_roots", []), ("precision", "fp32"), ("ema", 0.0)):
+        for key, default in (("extra_roots", []), ("precision", "fp32"), ("ema", 0.0), ("loss_weighting", "paper")):
             if d[key] == default:
                 del d[key]
         return d
@@ -95,17 +96,19 @@ def _encoder_dtype(precision: str) -> torch.dtype | None:
     raise AvoXaiError(f"unknown training precision {precision!r}; choose fp32 or bf16")
 
 
-def _validate(model: VONet, criterion: PaperLoss, data: list[SequenceData], batches) -> float:
+def _validate(model: VONet, criteria: list[torch.nn.Module], data: list[SequenceData], batches) -> list[float]:
+    """Mean per-frame value of each criterion over the held-out windows."""
     model.eval()
-    total, count = 0.0, 0
+    totals, count = [0.0] * len(criteria), 0
     with torch.no_grad():
         for windows in batches:
             pairs, T = make_batch(data, windows)
             xi, _ = model(pairs)
-            loss = criterion(xi, T)
-            total += float(loss.sum())
+            for k, criterion in enumerate(criteria):
+                loss = criterion(xi, T)
+                totals[k] += float(loss.sum())
             count += loss.numel()
-    return total / max(count, 1)
+    return [t / max(count, 1) for t in totals]
 
 
 def train(settings: TrainSettings, out: str | os.PathLike, resume: bool = False,
@@ -152,8 +155,18 @@ def train(settings: TrainSettings, out: str | os.PathLike, resume: bool = False,
     averaged = (AveragedModel(model, multi_avg_fn=get_ema_multi_avg_fn(settings.ema), use_buffers=True)
                 if settings.ema else None)
     kept = averaged.module if averaged is not None else model
-    criterion = PaperLoss(cov)
-    opt = torch.optim.Adam(model.parameters(), lr=settings.lr)
+    try:
+        criterion = training_criterion(settings.loss_weighting, cov)
+    except ValueError as exc:
+        raise AvoXaiError(str(exc)) from None
+    # the paper's loss is what validation reports (and what the analyses trace) in every run
+    criteria = [criterion] if isinstance(criterion, PaperLoss) else [criterion, PaperLoss(cov)]
+    # the axis variances learn 10x faster than the network, so that they settle within the first
+    # epochs (at the network's rate a log-variance needs thousands of steps to reach the residual)
+    groups = [{"params": list(model.parameters())}]
+    if list(criterion.parameters()):
+        groups.append({"params": list(criterion.parameters()), "lr": 10 * settings.lr})
+    opt = torch.optim.Adam(groups, lr=settings.lr)
     sched = (torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=settings.epochs, eta_min=0.05 * settings.lr)
              if settings.lr_decay else None)
     start_epoch, best, best_epoch, since_best, history = 0, float("inf"), -1, 0, []
@@ -166,6 +179,8 @@ def train(settings: TrainSettings, out: str | os.PathLike, resume: bool = False,
             raise AvoXaiError(f"{spath} was written with other settings; resume with the same options "
                               "or drop --resume")
         model.load_state_dict(state["model"])
+        if state.get("criterion"):
+            criterion.load_state_dict(state["criterion"])
         if averaged is not None:
             averaged.load_state_dict(state["ema"])
         opt.load_state_dict(state["optimizer"])
@@ -212,8 +227,10 @@ def train(settings: TrainSettings, out: str | os.PathLike, resume: bool = False,
         bar.close()
         if sched is not None:
             sched.step()
-        val = _validate(kept, criterion, data, sampler.val_batches())
+        val, *val_paper = _validate(kept, criteria, data, sampler.val_batches())
         history.append({"epoch": epoch + 1, "train_loss": running, "val_loss": val,
+                        **({"val_paper_loss": val_paper[0]} if val_paper else {}),
+                        **({"axis_scales": criterion.axis_scales()} if hasattr(criterion, "axis_scales") else {}),
                         "seconds": round(time.perf_counter() - t_start, 1)})
         improved = val < best
         if improved:
@@ -223,11 +240,13 @@ def train(settings: TrainSettings, out: str | os.PathLike, resume: bool = False,
         else:
             since_best += 1
         if progress:
-            tqdm.write(f"epoch {epoch + 1}: train {running:.4f}  val {val:.4f}" + ("  (best)" if improved else ""))
+            tqdm.write(f"epoch {epoch + 1}: train {running:.4f}  val {val:.4f}"
+                       + (f" (paper's loss {val_paper[0]:.4f})" if val_paper else "") + ("  (best)" if improved else ""))
         with atomic_file(spath, "wb") as fh:
             torch.save({"settings": settings.to_dict(), "model": model.state_dict(), "optimizer": opt.state_dict(),
                         "scheduler": sched.state_dict() if sched is not None else None,
                         "ema": averaged.state_dict() if averaged is not None else None,
+                        "criterion": criterion.state_dict(),
                         "epoch": epoch + 1, "best": best, "best_epoch": best_epoch, "since_best": since_best,
                         "history": history, "torch_rng": torch.get_rng_state()}, fh)
         if since_best >= settings.patience:
