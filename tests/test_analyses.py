@@ -113,12 +113,18 @@ def test_loss_cli_and_report_assembly(tiny_checkpoints, kitti_mini, kitti_masks,
     assert _cli("loss", "--seq", "06", "--frames", "3:20", "--kitti-root", kitti_mini, "--models", models,
                 "--seg-masks", kitti_masks, "--out", out) == 0
     loss = pd.read_csv(out / "loss.csv")
-    assert list(loss.columns) == ["model", "frame", "loss", "t_err", "r_err"] and len(loss) == 34
+    axes = ["loss_x", "loss_y", "loss_z", "loss_rx", "loss_ry", "loss_rz"]
+    assert list(loss.columns) == ["model", "frame", "loss", "t_err", "r_err", *axes] and len(loss) == 34
+    assert np.allclose(loss[axes].sum(axis=1), loss["loss"], rtol=1e-9, atol=1e-12)  # the axes split the loss
     assert (loss["loss"] >= 0).all() and loss["t_err"].between(0, 5).all()
     area = pd.read_csv(out / "moving_area.csv")
     assert area["moving_area"].between(0.04, 0.06).all()  # the 100x200 'car' of 370x1226
     fl = pd.read_csv(out / "fluctuation.csv")
-    assert set(fl.columns) >= {"model", "mean_loss", "std_loss", "max_jump"}
+    assert set(fl.columns) >= {"model", "mean_loss", "std_loss", "max_jump", "share_ry"}
+    shares = fl[[f"share_{a.removeprefix('loss_')}" for a in axes]]
+    assert np.allclose(shares.sum(axis=1), 1.0)
+    first = loss[loss["model"] == loss["model"].iloc[0]]
+    assert fl["share_z"].iloc[0] == pytest.approx(first["loss_z"].sum() / first["loss"].sum())
     assert (out / "loss_trace.png").is_file()
     sal = tmp_path / "sal"
     assert _cli("saliency", "--seq", "06", "--frames", "3:5", "--kitti-root", kitti_mini, "--models", models,

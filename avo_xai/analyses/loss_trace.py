@@ -34,13 +34,16 @@ class LossTrace:
     checkpoints: dict[str, Checkpoint] = field(default_factory=dict)
 
     def fluctuation(self) -> pd.DataFrame:
-        """Per model: mean and std of the loss, its largest frame-to-frame jump, mean errors."""
+        """Per model: mean and std of the loss, its largest frame-to-frame jump, mean errors and
+        the share of the loss on each axis."""
         rows = []
         for model, g in self.table.groupby("model", sort=False):
             loss = g["loss"].to_numpy()
             rows.append({"model": model, "mean_loss": float(loss.mean()), "std_loss": float(loss.std()),
                          "max_jump": float(np.abs(np.diff(loss)).max()) if len(loss) > 1 else 0.0,
-                         "mean_t_err_m": float(g["t_err"].mean()), "mean_r_err_deg": float(g["r_err"].mean())})
+                         "mean_t_err_m": float(g["t_err"].mean()), "mean_r_err_deg": float(g["r_err"].mean()),
+                         **{f"share_{axis}": float(g[f"loss_{axis}"].sum() / loss.sum()) if loss.sum() else 0.0
+                            for axis in AXES if f"loss_{axis}" in g}})
         return pd.DataFrame(rows)
 
     def _repr_html_(self) -> str:
@@ -48,16 +51,24 @@ class LossTrace:
             self.fluctuation().to_html(index=False, float_format=lambda v: f"{v:.4g}")
 
 
+#: the axes of xi, translation first; ``loss_<axis>`` columns split the loss among them
+AXES = ("x", "y", "z", "rx", "ry", "rz")
+
+
 def per_frame_errors(xi: np.ndarray, T_star: np.ndarray, target_cov: np.ndarray) -> pd.DataFrame:
-    """Loss, translation error (m) and rotation error (deg) of increments xi against T*."""
+    """Loss, translation error (m), rotation error (deg) of increments xi against T*, and the
+    loss's share on each axis (``loss_x`` ... ``loss_rz``, summing to ``loss``)."""
     xi_t = torch.as_tensor(xi, dtype=torch.float64)
     T = torch.as_tensor(T_star, dtype=torch.float64)
-    loss = PaperLoss(target_cov).double()(xi_t, T).numpy()
+    criterion = PaperLoss(target_cov).double()
+    loss = criterion(xi_t, T).numpy()
+    shares = criterion.per_axis(xi_t, T).numpy()
     E = se3_inverse(T) @ se3_exp(xi_t)
     t_err = E[:, :3, 3].norm(dim=-1).numpy()
     cos = ((E[:, 0, 0] + E[:, 1, 1] + E[:, 2, 2] - 1) / 2).clamp(-1, 1)
     r_err = np.degrees(torch.arccos(cos).numpy())
-    return pd.DataFrame({"loss": loss, "t_err": t_err, "r_err": r_err})
+    return pd.DataFrame({"loss": loss, "t_err": t_err, "r_err": r_err,
+                         **{f"loss_{axis}": shares[:, k] for k, axis in enumerate(AXES)}})
 
 
 def run_loss_trace(models: dict[str, tuple[VONet, Checkpoint]], sequence: KittiSequence, frames: range,

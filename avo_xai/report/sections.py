@@ -131,7 +131,8 @@ def _loss(folder: Path, m: dict, compact: bool) -> list[Section]:
     return [
         Section(f"Loss trace: sequence {p['seq']}, frames {p['frames']}", text=[
             "The paper's frame-to-frame loss 1/2 g^T Sigma^-1 g (each checkpoint's training covariance) per "
-            f"model; shaded: the share of the image covered by {m.get('moving_origin', 'moving objects')}."],
+            f"model; shaded: the share of the image covered by {m.get('moving_origin', 'moving objects')}. "
+            "The share_ columns split the loss among the axes x y z rx ry rz (translation first)."],
             figures=_figure_sections(folder), tables=[table(_csv(folder, "fluctuation.csv"), "fluctuation per model",
                                                             index=False)]),
         *([] if compact else [Section("Per-frame values", tables=[table(_csv(folder, "loss.csv"), index=False)])]),

@@ -44,6 +44,14 @@ class PaperLoss(nn.Module):
         g = geodesic_residual(xi, T_star.to(xi.dtype))
         return 0.5 * torch.einsum("...i,ij,...j->...", g, self.sigma_inv.to(g.dtype), g)
 
+    def per_axis(self, xi: torch.Tensor, T_star: torch.Tensor) -> torch.Tensor:
+        """(…, 6) shares 1/2 g_i (Sigma^-1 g)_i of the loss, x y z rx ry rz; they sum to it.
+
+        Which axes a model's loss is made of: mostly those it cannot read, once it is trained.
+        """
+        g = geodesic_residual(xi, T_star.to(xi.dtype))
+        return 0.5 * g * (g @ self.sigma_inv.to(g.dtype).T)
+
 
 class LearnedAxisWeights(nn.Module):
     """The paper's loss with a learned precision per whitened axis (training only).
