@@ -187,6 +187,10 @@ def test_learned_loss_weighting_trains_resumes_and_reports_the_papers_loss(synth
     torch.save(state, state_path(out))
     second = train(TrainSettings(**{**settings.__dict__, "epochs": 2}), out, resume=True, progress=False)
     assert [e["epoch"] for e in second.history] == [1, 2] and second.history[1]["axis_scales"] != h["axis_scales"]
+    # with a warm-up the precisions wait: the first epoch is the paper's loss exactly
+    waited = train(TrainSettings(**{**settings.__dict__, "weight_warmup": 1}), tmp_path / "w.pt", progress=False)
+    assert waited.history[0]["axis_scales"] == [1.0] * 6
+    assert waited.history[0]["val_loss"] == pytest.approx(waited.history[0]["val_paper_loss"], rel=1e-5)
     # the paper's weighting keeps its old settings record (and no extra history fields)
     plain = train(TrainSettings(**{**settings.__dict__, "loss_weighting": "paper"}), tmp_path / "p.pt", progress=False)
     assert "loss_weighting" not in load_checkpoint(tmp_path / "p.pt").provenance["settings"]

@@ -46,6 +46,9 @@ from avo_xai.cli._common import kitti_root_option, parse_seqs, resolve_data, spl
               help="learned: the paper's loss with a learned precision per axis (Kendall and Cipolla's "
                    "homoscedastic weighting), so that unreadable road vibration stops outweighing yaw and "
                    "speed; validation also reports the paper's loss.")
+@click.option("--weight-warmup", type=click.IntRange(0, 10000), default=0, show_default=True,
+              help="With --loss-weighting learned: epochs on the paper's weights before the axis precisions "
+                   "start to learn.")
 @click.option("--input-size", default=None, help="HEIGHTxWIDTH fed to the network (default: the config's).")
 @click.option("--eval-seqs", default=None, help="After training, evaluate on these sequences and record the metrics.")
 @click.option("--seed", type=int, default=0, show_default=True)
@@ -55,7 +58,7 @@ from avo_xai.cli._common import kitti_root_option, parse_seqs, resolve_data, spl
 @click.option("--out", required=True, type=click.Path(dir_okay=False, path_type=Path), help="Checkpoint to write.")
 def train(arch, config_name, kitti_root, train_seqs, camera, epochs, batch_size, min_len, max_len, len_warmup, lr,
           lr_decay, threads, patience, flip, extra_seeds, input_size, eval_seqs, seed, init, skip, precision,
-          ema, loss_weighting, resume, out) -> None:
+          ema, loss_weighting, weight_warmup, resume, out) -> None:
     """Train a VO model (Adam, random sub-sequences, early stopping on 5 % held-out data)."""
     from avo_xai.cli.synth_cmd import parse_size
     from avo_xai.errors import AvoXaiError
@@ -90,7 +93,7 @@ def train(arch, config_name, kitti_root, train_seqs, camera, epochs, batch_size,
                              min_len=min_len, max_len=max_len, lr=lr, patience=patience, flip=flip, seed=seed,
                              lr_decay=lr_decay, threads=threads, len_warmup=len_warmup,
                              init=str(init) if init else None, skip=skip, precision=precision, ema=ema,
-                             loss_weighting=loss_weighting)
+                             loss_weighting=loss_weighting, weight_warmup=weight_warmup)
     result = run_training(settings, out, resume=resume)
     click.echo(f"trained {arch}/{config.name}: {result.epochs_run} epochs in {result.seconds / 60:.1f} min, "
                f"best validation loss {result.best_val_loss:.4f} at epoch {result.best_epoch}"

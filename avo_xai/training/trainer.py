@@ -58,6 +58,7 @@ class TrainSettings:
     precision: str = "fp32"  # "bf16": the encoder under bfloat16 autocast (AMX / AVX512-BF16 CPUs)
     ema: float = 0.0  # decay per batch of an exponential moving average of the weights (0: none)
     loss_weighting: str = "paper"  # "learned": the paper's loss with learned axis precisions
+    weight_warmup: int = 0  # with "learned": epochs on the paper's weights before the precisions learn
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -65,7 +66,8 @@ class TrainSettings:
         d["train_seqs"] = list(self.train_seqs)
         d["extra_roots"] = list(self.extra_roots)
         # settings of runs from before these options compare equal
-        for key, default in (("extra_roots", []), ("precision", "fp32"), ("ema", 0.0), ("loss_weighting", "paper")):
+        for key, default in (("extra_roots", []), ("precision", "fp32"), ("ema", 0.0), ("loss_weighting", "paper"),
+                             ("weight_warmup", 0)):
             if d[key] == default:
                 del d[key]
         return d
@@ -203,6 +205,10 @@ def train(settings: TrainSettings, out: str | os.PathLike, resume: bool = False,
     stopped_early = False
     for epoch in range(start_epoch, settings.epochs):
         model.train()
+        # learned precisions wait until the network reads every axis: started at once, they settle on
+        # the first axes it learns (speed, pitch) and the weight leaves yaw before it is learned
+        for p in criterion.parameters():
+            p.requires_grad_(epoch >= settings.weight_warmup)
         batches = sampler.train_batches(settings.seed * 100003 + epoch,
                                         max_len=settings.min_len if epoch < settings.len_warmup else None)
         running = None
