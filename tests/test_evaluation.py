@@ -16,8 +16,8 @@ from avo_xai.inference.runner import predict_sequence
 from avo_xai.models.checkpoint import load_checkpoint
 from avo_xai.models.onnx_export import export_step, onnx_session
 
-#: what the shipped small models reach on built-in 07 (the issue's bar is 10 %; see the README)
-SHIPPED_T_REL_07 = 12.0
+#: the issue's bar for the shipped small models on built-in 07 (they read 8.3 and 9.5 %; see the README)
+SHIPPED_T_REL_07 = 10.0
 
 
 def test_onnx_step_agrees_with_torch(tiny_checkpoints, tmp_path):
@@ -93,6 +93,9 @@ def test_shipped_weights_are_registered_and_learned_ego_motion():
         assert r["arch"] == name and r["config"] == "small" and r["size_mb"] <= 10.0
         assert r["train_seqs"] == ["00", "01", "02", "08", "09"]
         assert len(r["sha256"]) == 64
+        # trained on learned axis weights, selected by them; the zoo also gives the paper's loss
+        assert r["loss_weighting"] == "learned" and 0.5 < r["val_paper_loss"] < 3.0
+        assert r["val_paper_loss"] != r["val_loss"]
         # learned ego-motion: well below the zero-motion baseline on every test sequence
         zero = load_checkpoint(r["file"]).provenance["zero_motion_t_rel_percent"]
         assert set(r["metrics"]) == {"03", "04", "05", "06", "07", "10"}

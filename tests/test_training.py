@@ -50,7 +50,7 @@ def test_learned_axis_weights_start_as_the_papers_loss_and_settle_at_the_residua
     # a model that misses sway by its whole spread but yaw by a tenth of it
     miss = np.array([1.0, 1.0, 0.2, 0.5, 0.1, 0.8]) * np.sqrt(np.diag(cov))
     g = torch.as_tensor(rng.normal(scale=miss, size=(400, 6)))
-    xi = torch.as_tensor(se3_log(se3_exp(g) @ T_star.numpy()))
+    xi = se3_log(se3_exp(g) @ T_star)
     learned, paper = LearnedAxisWeights(cov).double(), PaperLoss(cov).double()
     assert torch.allclose(learned(xi, T_star), paper(xi, T_star), rtol=1e-5)  # s = 0: the paper's loss
     opt = torch.optim.Adam(learned.parameters(), lr=0.05)

@@ -7,6 +7,13 @@ import json
 import click
 
 
+def _val(r: dict) -> str:
+    if r.get("loss_weighting", "paper") == "paper":
+        return f"val loss {r['val_loss']:.4f}"
+    return (f"val loss {r['val_paper_loss']:.4f} (the paper's; trained on {r['loss_weighting']} axis weights, "
+            f"{r['val_loss']:.4f} on them)")
+
+
 @click.command()
 @click.option("--json", "as_json", is_flag=True, help="Print JSON instead of a table.")
 def zoo(as_json: bool) -> None:
@@ -27,6 +34,6 @@ def zoo(as_json: bool) -> None:
         click.echo(f"{r['name']:8s} {r['arch']}/{r['config']}  input {r['input_size']}  "
                    f"{r['parameters'] / 1e6:.2f} M params  {r['size_mb']} MB")
         click.echo(f"         trained on {r['training_data']} sequences {','.join(r['train_seqs'] or [])}, "
-                   f"{r['epochs']} epochs ({r['training_minutes']} min), val loss {r['val_loss']:.4f}")
+                   f"{r['epochs']} epochs ({r['training_minutes']} min), {_val(r)}")
         click.echo(f"         t_rel {trel}")
         click.echo(f"         sha256 {r['sha256']}")

@@ -52,6 +52,15 @@ def training_stages(provenance: dict) -> list[dict]:
     return stages[::-1]
 
 
+def _paper_val_loss(prov: dict) -> float | None:
+    """The paper's validation loss at the kept epoch (a run on learned weights selects by its own)."""
+    best = prov.get("best_epoch")
+    for h in prov.get("history") or []:
+        if h.get("epoch") == best:
+            return h.get("val_paper_loss", h.get("val_loss"))
+    return prov.get("val_loss")
+
+
 def entries() -> list[dict]:
     """One row per shipped model: name, architecture, configuration, data, metrics, sha256."""
     rows = []
@@ -70,6 +79,8 @@ def entries() -> list[dict]:
             "training_data": prov.get("data"), "train_seqs": prov.get("train_seqs"),
             "epochs": "+".join(str(st["epochs"]) for st in stages),
             "val_loss": prov.get("val_loss"),
+            "loss_weighting": (prov.get("settings") or {}).get("loss_weighting", "paper"),
+            "val_paper_loss": _paper_val_loss(prov),
             "training_minutes": round(sum(st["seconds"] for st in stages) / 60.0, 1),
             "metrics": prov.get("metrics", {}), "sha256": ckpt.sha256,
             "size_mb": round(path.stat().st_size / 1e6, 2),
