@@ -43,7 +43,7 @@ class LossTrace:
                          "max_jump": float(np.abs(np.diff(loss)).max()) if len(loss) > 1 else 0.0,
                          "mean_t_err_m": float(g["t_err"].mean()), "mean_r_err_deg": float(g["r_err"].mean()),
                          **{f"share_{axis}": float(g[f"loss_{axis}"].sum() / loss.sum()) if loss.sum() else 0.0
-                            for axis in AXES if f"loss_{axis}" in g}})
+                            for axis in AXES}})
         return pd.DataFrame(rows)
 
     def _repr_html_(self) -> str:
