@@ -1,4 +1,4 @@
-"""Shared fixtures. Real KITTI material lives in ../shared/data (never copied into the repo)."""
+"""Shared fixtures. The real KITTI material the tests read lives in tests/data (see its README)."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-SHARED_DATA = Path(os.environ.get("AVO_XAI_SHARED_DATA", REPO.parent / "shared" / "data"))
+REAL_DATA = Path(__file__).resolve().parent / "data"
 
 # Built-in data and caches of the test session live apart from the user's cache; the folder
 # persists between runs like a build cache (the generator version is part of its layout).
@@ -25,16 +25,17 @@ except ImportError:  # pragma: no cover
 
 
 @pytest.fixture(scope="session")
-def shared_data() -> Path:
-    """The real-data folder; a missing folder fails (never skips) the tests that need it."""
-    if not (SHARED_DATA / "kitti_mini").is_dir():
-        pytest.fail(f"real test data not found at {SHARED_DATA}; set AVO_XAI_SHARED_DATA")
-    return SHARED_DATA
+def real_data() -> Path:
+    """The repository's real-data folder (trimmed copies of ../shared/data); never skipped."""
+    if not (REAL_DATA / "kitti_mini").is_dir():
+        pytest.fail(f"real test data not found at {REAL_DATA}; it is part of the repository")
+    return REAL_DATA
 
 
 @pytest.fixture(scope="session")
-def kitti_mini(shared_data: Path) -> Path:
-    return shared_data / "kitti_mini"
+def kitti_mini(real_data: Path) -> Path:
+    """A KITTI root with the first 16 real frames of sequence 06 (gray, 1226x370) and their poses."""
+    return real_data / "kitti_mini"
 
 
 @pytest.fixture(scope="session")

@@ -39,11 +39,11 @@ def test_category_masses_and_shares_by_hand():
 
 @pytest.fixture()
 def kitti_masks(kitti_mini, tmp_path):
-    """Label-id masks for kitti_mini frames 0..20: road below the horizon, a 'car' box, sky, building."""
+    """Label-id masks for kitti_mini frames 0..15: road below the horizon, a 'car' box, sky, building."""
     folder = tmp_path / "masks"
     folder.mkdir()
     h, w = 370, 1226
-    for f in range(21):
+    for f in range(16):
         m = np.full((h, w), 11, np.uint8)  # building
         m[:120] = 23  # sky
         m[220:] = 7  # road
@@ -82,9 +82,11 @@ def test_consistency_bad_masks(tiny_checkpoints, kitti_mini, kitti_masks, tmp_pa
     base = ["consistency", "--seq", "06", "--kitti-root", kitti_mini, "--models", tiny_checkpoints["avo"],
             "--steps", "4", "--no-cache"]
     # frames without masks: named in the error
-    assert _cli(*base, "--seg-masks", kitti_masks, "--frames", "18:24", "--out", tmp_path / "a") == 1
+    for f in (12, 13, 14):
+        (kitti_masks / f"{f:06d}.png").unlink()
+    assert _cli(*base, "--seg-masks", kitti_masks, "--frames", "10:15", "--out", tmp_path / "a") == 1
     err = capsys.readouterr().err
-    assert "000021-000023" in err and len(err.strip().splitlines()) == 1 and not (tmp_path / "a").exists()
+    assert "000012-000014" in err and len(err.strip().splitlines()) == 1 and not (tmp_path / "a").exists()
     # unknown label values: reported by value
     bad = kitti_masks / "000006.png"
     m = cv2.imread(str(bad), cv2.IMREAD_UNCHANGED)
@@ -110,11 +112,11 @@ def test_masks_of_another_size_are_resized_and_said_so(tiny_checkpoints, kitti_m
 def test_loss_cli_and_report_assembly(tiny_checkpoints, kitti_mini, kitti_masks, tmp_path, capsys):
     models = f"{tiny_checkpoints['avo']},{tiny_checkpoints['deepvo']}"
     out = tmp_path / "loss"
-    assert _cli("loss", "--seq", "06", "--frames", "3:20", "--kitti-root", kitti_mini, "--models", models,
+    assert _cli("loss", "--seq", "06", "--frames", "3:16", "--kitti-root", kitti_mini, "--models", models,
                 "--seg-masks", kitti_masks, "--out", out) == 0
     loss = pd.read_csv(out / "loss.csv")
     axes = ["loss_x", "loss_y", "loss_z", "loss_rx", "loss_ry", "loss_rz"]
-    assert list(loss.columns) == ["model", "frame", "loss", "t_err", "r_err", *axes] and len(loss) == 34
+    assert list(loss.columns) == ["model", "frame", "loss", "t_err", "r_err", *axes] and len(loss) == 26
     assert np.allclose(loss[axes].sum(axis=1), loss["loss"], rtol=1e-9, atol=1e-12)  # the axes split the loss
     assert (loss["loss"] >= 0).all() and loss["t_err"].between(0, 5).all()
     area = pd.read_csv(out / "moving_area.csv")

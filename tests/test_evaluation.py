@@ -40,11 +40,11 @@ def test_backends_give_the_same_trajectory(tiny_checkpoints, kitti_mini, tmp_pat
     ckpt = load_checkpoint(tiny_checkpoints["deepvo"])
     model = ckpt.build_model()
     seq = KittiOdometry(kitti_mini).sequence("06")
-    stack = FrameStack.load(seq, range(20), ckpt.input_size, progress=False)
+    stack = FrameStack.load(seq, range(16), ckpt.input_size, progress=False)
     a = predict_sequence(model, stack, "torch", progress=False)
     b = predict_sequence(model, stack, "onnxruntime", onnx_path=export_step(model, tmp_path / "d.onnx"),
                          progress=False)
-    assert a.xi.shape == (19, 6) and np.abs(a.xi - b.xi).max() < 1e-4
+    assert a.xi.shape == (15, 6) and np.abs(a.xi - b.xi).max() < 1e-4
     assert np.allclose(a.poses[0], np.eye(4)) and np.abs(a.poses - b.poses).max() < 1e-3
 
 
@@ -61,12 +61,12 @@ def test_evaluate_cli_writes_the_bundle(tiny_checkpoints, kitti_mini, tmp_path, 
     records = json.loads((out / "metrics.json").read_text())
     by = {(r["model"], r["seq"]): r for r in records}
     assert by[("avo:avo-tiny", "11")]["t_rel_percent"] is None and "no ground truth" in by[("avo:avo-tiny", "11")]["note"]
-    # kitti_mini is 60 m long: no 100 m segment, so t_rel is absent with a reason, ATE is there
+    # kitti_mini is 18 m long: no 100 m segment, so t_rel is absent with a reason, ATE is there
     assert by[("zero-motion", "06")]["t_rel_percent"] is None and by[("zero-motion", "06")]["ate_rmse_m"] > 10
     for m in ("avo:avo-tiny", "deepvo:deepvo-tiny"):
         for s in ("06", "11"):
             poses = np.loadtxt(out / m / f"{s}.txt")
-            assert poses.shape == (51, 12)
+            assert poses.shape == (16, 12)
     assert (out / "table1.csv").is_file() and "| seq |" in (out / "table1.md").read_text()
     assert (out / "trajectory_06.png").is_file()
     html = (out / "report.html").read_text()
@@ -120,7 +120,7 @@ def test_shipped_weights_reach_their_recorded_metric_on_builtin_07():
         assert t_rel <= SHIPPED_T_REL_07 and t_rel < 0.25 * zero
 
 
-def test_mirrored_evaluation_drives_the_mirror_image_sequence(tiny_checkpoints, kitti_mini, shared_data, tmp_path,
+def test_mirrored_evaluation_drives_the_mirror_image_sequence(tiny_checkpoints, kitti_mini, real_data, tmp_path,
                                                                capsys):
     from avo_xai.data.poses import read_pose_file
     from avo_xai.evaluation.evaluate import evaluate_models
@@ -128,7 +128,7 @@ def test_mirrored_evaluation_drives_the_mirror_image_sequence(tiny_checkpoints, 
     from avo_xai.geometry import mirror_poses, relative_poses, se3_exp, se3_log
 
     # the KITTI metric is the same for a drive and its mirror image (real KITTI 04, a drifting estimate)
-    gt = read_pose_file(shared_data / "kitti_gt_poses" / "04.txt").poses
+    gt = read_pose_file(real_data / "kitti_gt_poses" / "04.txt").poses
     rel = relative_poses(gt)
     drift = se3_exp(np.tile([0.01, 0.0, -0.02, 0.0, 0.002, 0.0], (len(rel), 1)))
     poses = [gt[0]]
@@ -148,7 +148,7 @@ def test_mirrored_evaluation_drives_the_mirror_image_sequence(tiny_checkpoints, 
     result = evaluate_models({"d": (model, ckpt)}, kitti_mini, ["06"], mirror=True, progress=False)
     seq_gt = KittiOdometry(kitti_mini).sequence("06").poses
     assert np.allclose(result.ground_truth["06-mirrored"], mirror_poses(seq_gt))
-    stack = FrameStack.load(KittiOdometry(kitti_mini).sequence("06"), range(51), ckpt.input_size, progress=False)
+    stack = FrameStack.load(KittiOdometry(kitti_mini).sequence("06"), range(16), ckpt.input_size, progress=False)
     assert torch.equal(stack.mirrored().pairs(1, 4), stack.pairs(1, 4).flip(-1))
     flipped = predict_sequence(model, stack.mirrored(), "torch", start_pose=mirror_poses(seq_gt)[0], progress=False)
     got = result.predictions[("d", "06-mirrored")]

@@ -358,17 +358,17 @@ def test_float32_accuracy_near_pi(gap):
 
 # --------------------------------------------------------------------------- real KITTI poses
 
-KITTI_SEQUENCES = [f"{n:02d}" for n in range(11)]
+KITTI_SEQUENCES = ["00", "04", "07"]  # the ground-truth files kept in tests/data
 
 
 @pytest.fixture(scope="module")
-def kitti_poses(shared_data: Path) -> dict[str, np.ndarray]:
-    folder = shared_data / "kitti_gt_poses"
+def kitti_poses(real_data: Path) -> dict[str, np.ndarray]:
+    folder = real_data / "kitti_gt_poses"
     return {seq: read_pose_file(folder / f"{seq}.txt").poses for seq in KITTI_SEQUENCES}
 
 
 def test_kitti_relative_poses_round_trip_through_log(kitti_poses):
-    """Every consecutive relative pose of KITTI 00-10 (about 23k) survives exp(log(T))."""
+    """Every consecutive relative pose of KITTI 00, 04 and 07 (5.9k) survives exp(log(T))."""
     total = 0
     for seq, raw in kitti_poses.items():
         clean = project_to_so3(raw)
@@ -383,11 +383,11 @@ def test_kitti_relative_poses_round_trip_through_log(kitti_poses):
         devkit = np.arccos(np.clip((np.trace(T[:, :3, :3], axis1=1, axis2=2) - 1) / 2, -1, 1))
         np.testing.assert_allclose(rotation_angle(T), devkit, rtol=0, atol=1e-7)
         total += len(T)
-    assert total == 23201 - 11  # 23201 poses in 11 files
+    assert total == 4541 + 271 + 1101 - 3  # poses in the three files
 
 
 def test_kitti_relative_poses_match_matrix_inverse(kitti_poses):
-    clean = project_to_so3(kitti_poses["05"])
+    clean = project_to_so3(kitti_poses["07"])
     expected = np.linalg.inv(clean[:-1]) @ clean[1:]
     np.testing.assert_allclose(relative_poses(clean), expected, rtol=0, atol=1e-9)
 

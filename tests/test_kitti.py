@@ -59,9 +59,9 @@ def make_layout(root: Path, seq: str = "00", n: int = 4, size: tuple[int, int] =
 def test_kitti_mini_frames_are_gray_replicated_to_rgb(kitti_mini: Path, seq06: KittiSequence):
     assert KittiOdometry(kitti_mini).sequences() == ["06"]
     assert seq06.camera == "image_0"  # no image_2 on disk: falls back to the gray camera
-    assert seq06.n_frames == 51 and seq06.frame_indices == list(range(51))
+    assert seq06.n_frames == 16 and seq06.frame_indices == list(range(16))
     assert seq06.image_size == (370, 1226)
-    for i in (0, 50):
+    for i in (0, 15):
         rgb = seq06.load_rgb(i)
         assert rgb.shape == (370, 1226, 3) and rgb.dtype == np.uint8
         gray = cv2.imread(str(kitti_mini / "sequences/06/image_0" / f"{i:06d}.png"),
@@ -82,19 +82,19 @@ def test_kitti_mini_calibration_and_times(seq06: KittiSequence):
     with pytest.raises(DataError, match="P2.*P0, P1"):
         calib.K("image_2")
     times = seq06.times
-    assert times.shape == (51,) and times[0] == 0.0
-    assert np.diff(times) == pytest.approx(np.full(50, 0.1036), abs=0.002)  # 10 Hz camera
+    assert times.shape == (16,) and times[0] == 0.0
+    assert np.diff(times) == pytest.approx(np.full(15, 0.1036), abs=0.002)  # 10 Hz camera
 
 
 def test_kitti_mini_poses_and_relative_poses(seq06: KittiSequence):
     assert seq06.has_ground_truth and "has ground truth" in seq06.ground_truth_note
     poses = seq06.poses
-    assert poses.shape == (51, 4, 4)
+    assert poses.shape == (16, 4, 4)
     np.testing.assert_allclose(poses[0], np.eye(4), atol=1e-9)
-    steps = np.array([np.linalg.norm(seq06.relative_pose(i)[:3, 3]) for i in range(1, 51)])
+    steps = np.array([np.linalg.norm(seq06.relative_pose(i)[:3, 3]) for i in range(1, 16)])
     assert np.all((steps > 1.0) & (steps < 1.4))  # about 1.2 m a frame
-    assert steps.sum() == pytest.approx(59.9, abs=0.1)  # data README: 59.9 m in all
-    for i in (1, 25, 50):  # P_{i-1} @ rel_i reproduces P_i
+    assert steps.sum() == pytest.approx(17.9, abs=0.1)  # 17.9 m over the 16 frames kept
+    for i in (1, 8, 15):  # P_{i-1} @ rel_i reproduces P_i
         np.testing.assert_allclose(poses[i - 1] @ seq06.relative_pose(i), poses[i], atol=1e-9)
     np.testing.assert_allclose(seq06.relative_poses()[9], seq06.relative_pose(10), atol=1e-12)
     with pytest.raises(DataError, match="frame 0 .* no previous frame"):
@@ -116,18 +116,18 @@ def test_sequence_ids_are_normalised(kitti_mini: Path):
 
 
 def test_frame_ranges_on_kitti_mini(seq06: KittiSequence):
-    assert seq06.frames("10:20") == range(10, 20)
-    assert seq06.frames("45:") == range(45, 51)
+    assert seq06.frames("3:10") == range(3, 10)
+    assert seq06.frames("12:") == range(12, 16)
     assert seq06.frames(":5") == range(5)
-    assert seq06.frames("50") == range(50, 51)
-    assert seq06.frames(None) == range(51)
+    assert seq06.frames("15") == range(15, 16)
+    assert seq06.frames(None) == range(16)
     with pytest.raises(DataError) as err:
-        seq06.frames("40:60")
+        seq06.frames("10:30")
     msg = str(err.value)
-    assert "frames 40:60 out of range for sequence 06" in msg
-    assert "0:51 on disk at" in msg and str(seq06.camera_dir) in msg
-    with pytest.raises(DataError, match="frame 51 not in sequence 06"):
-        seq06.frame_path(51)
+    assert "frames 10:30 out of range for sequence 06" in msg
+    assert "0:16 on disk at" in msg and str(seq06.camera_dir) in msg
+    with pytest.raises(DataError, match="frame 16 not in sequence 06"):
+        seq06.frame_path(16)
 
 
 @pytest.mark.parametrize("text, expected", [
@@ -221,17 +221,17 @@ def test_indexed_pose_file_is_keyed_by_frame_index(kitti_mini: Path, tmp_path: P
     root.mkdir()
     (root / "sequences").symlink_to((kitti_mini / "sequences").resolve())  # the real frames
     truth = read_pose_file(kitti_mini / "poses" / "06.txt").poses
-    indexed = write_pose_file(tmp_path / "indexed.txt", truth, indices=np.arange(51))
+    indexed = write_pose_file(tmp_path / "indexed.txt", truth, indices=np.arange(16))
     lines = indexed.read_text().splitlines()
-    order = np.random.default_rng(1).permutation(51)
+    order = np.random.default_rng(1).permutation(16)
     (root / "poses").mkdir()
     (root / "poses" / "06.txt").write_text("\n".join(lines[k] for k in order) + "\n")
     assert read_pose_file(root / "poses" / "06.txt").indices[0] == order[0] != 0  # reordered
     seq = KittiOdometry(root).sequence("06")
     np.testing.assert_allclose(seq.poses, truth, atol=1e-8)
     # an indexed file that lacks a frame on disk names the file and the frame
-    (root / "poses" / "06.txt").write_text("\n".join(lines[:17] + lines[18:]) + "\n")
-    with pytest.raises(DataError, match=r"06\.txt has no pose for 1 frame.*frames 17\)"):
+    (root / "poses" / "06.txt").write_text("\n".join(lines[:11] + lines[12:]) + "\n")
+    with pytest.raises(DataError, match=r"06\.txt has no pose for 1 frame.*frames 11\)"):
         _ = KittiOdometry(root).sequence("06").poses
 
 
@@ -330,10 +330,10 @@ def test_bad_calib_and_times(tmp_path: Path):
 # --------------------------------------------------------------------------- colour and aux
 
 
-def test_colour_frames_load_in_rgb_order(shared_data: Path, tmp_path: Path):
+def test_colour_frames_load_in_rgb_order(real_data: Path, tmp_path: Path):
     folder = tmp_path / "sequences" / "06" / "image_2"
     folder.mkdir(parents=True)
-    sources = [shared_data / "kitti_color_06" / f"kitti06-{k}-color.png" for k in (12, 13)]
+    sources = [real_data / "kitti_color_06" / f"kitti06-{k}-color.png" for k in (12, 13)]
     for i, src in enumerate(sources):
         shutil.copy(src, folder / f"{i:06d}.png")
     seq = KittiOdometry(tmp_path).sequence("06")

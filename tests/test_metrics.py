@@ -79,8 +79,8 @@ def displacement_ratios(gt: np.ndarray, segments) -> list[float]:
     return ratios
 
 
-def evo_rmse(shared_data: Path, archive: str) -> float:
-    with zipfile.ZipFile(shared_data / "evo_kitti00" / "res_files" / archive) as zf:
+def evo_rmse(real_data: Path, archive: str) -> float:
+    with zipfile.ZipFile(real_data / "evo_kitti00" / "res_files" / archive) as zf:
         info = json.loads(zf.read("info.json"))
         assert "SE(3) Umeyama alignment" in info["title"]
         return float(json.loads(zf.read("stats.json"))["rmse"])
@@ -131,8 +131,8 @@ def reference_kitti(gt: np.ndarray, est: np.ndarray, align: str):
 
 
 @pytest.fixture(scope="module")
-def gt07(shared_data: Path) -> np.ndarray:
-    return read_pose_file(shared_data / "kitti_gt_poses" / "07.txt").poses
+def gt07(real_data: Path) -> np.ndarray:
+    return read_pose_file(real_data / "kitti_gt_poses" / "07.txt").poses
 
 
 @pytest.fixture(scope="module")
@@ -173,15 +173,15 @@ def test_umeyama_gives_a_proper_rotation_for_mirrored_points():
     ("KITTI_00_ORB.txt", "orb_ape.zip", 1.3034497),
     ("KITTI_00_SPTAM.txt", "sptam_ape.zip", 3.7384879),
 ])
-def test_ate_with_6dof_alignment_equals_evo_ape(shared_data, name, archive, published):
-    result = evaluate_pose_files(shared_data / "kitti_gt_poses" / "00.txt",
-                                 shared_data / "evo_kitti00" / name, align="6dof")
-    assert result.ate_rmse_m == pytest.approx(evo_rmse(shared_data, archive), rel=1e-9)
+def test_ate_with_6dof_alignment_equals_evo_ape(real_data, name, archive, published):
+    result = evaluate_pose_files(real_data / "kitti_gt_poses" / "00.txt",
+                                 real_data / "evo_kitti00" / name, align="6dof")
+    assert result.ate_rmse_m == pytest.approx(evo_rmse(real_data, archive), rel=1e-9)
     assert result.ate_rmse_m == pytest.approx(published, abs=1e-7)
     assert result.n_frames == 4541 and result.alignment == "6dof"
     # A rigid alignment moves the whole trajectory: the segment metric is unchanged by it.
-    plain = evaluate_pose_files(shared_data / "kitti_gt_poses" / "00.txt",
-                                shared_data / "evo_kitti00" / name, align="none")
+    plain = evaluate_pose_files(real_data / "kitti_gt_poses" / "00.txt",
+                                real_data / "evo_kitti00" / name, align="none")
     assert result.t_rel_percent == pytest.approx(plain.t_rel_percent, rel=1e-9)
     assert result.r_rel_deg_per_100m == pytest.approx(plain.r_rel_deg_per_100m, rel=1e-9)
     assert plain.ate_rmse_m > 2 * result.ate_rmse_m  # first-frame alignment only: larger ATE
@@ -337,7 +337,7 @@ def test_short_trajectory_has_no_kitti_metric_but_ate_and_rpe(kitti_mini):
     m = evaluate_odometry(gt, perturbed_copy(gt), align="none")
     assert m.n_segments == 0
     assert m.t_rel_percent is None and m.r_rel_deg_per_100m is None and m.r_rel_deg_per_m is None
-    assert "59.9 m" in m.note and "100 m" in m.note
+    assert "17.9 m" in m.note and "100 m" in m.note
     assert 0.0 < m.ate_rmse_m < 5.0 and 0.0 < m.rpe_trans_m < 1.0
     text = json.dumps(m.to_dict(), allow_nan=False)
     assert json.loads(text)["per_length"][0] == {"length_m": 100.0, "n_segments": 0,
