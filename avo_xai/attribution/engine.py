@@ -152,8 +152,9 @@ class SequenceIG:
         s = self.settings
         if frames.start < 1:
             raise AvoXaiError("frame 0 has no previous frame to pair with; start the range at 1 or later")
-        if stack.frames.start != 0 or stack.frames.stop < frames.stop:
-            raise AvoXaiError("the frame stack must start at frame 0 and cover the range (recurrent context)")
+        if stack.frames.start != 0 or stack.frames.step != 1 or stack.frames.stop < frames.stop:
+            raise AvoXaiError("the frame stack must hold consecutive frames from frame 0 through the range "
+                              "(recurrent context); load it with range(0, END)")
         if s.target == "loss" and T_star is None:
             raise AvoXaiError(f"target 'loss' needs ground truth, and sequence {stack.sequence.seq} has none; "
                               "choose another --target")
@@ -166,15 +167,17 @@ class SequenceIG:
         with retained_heap():  # across frames too: each frame's first steps would fault again
             for t in tqdm(frames, desc=f"IG {self.name} seq {stack.sequence.seq}", unit="frame",
                           disable=not progress, leave=False):
-                fa = cache.get(self, stack, t) if cache is not None else None
+                t_star = None if T_star is None else T_star[t]
+                # the cache key covers the frames 0..t of the stack (pair and recurrent state)
+                # and the target's ground truth, so changed input never hits
+                fa = cache.get(self, stack, t, t_star) if cache is not None else None
                 if fa is None:
                     pair = stack.pairs(t, t + 1)
                     prev = pair[:, :3].contiguous()
                     cur = pair[:, 3:].contiguous()
-                    fa = self.attribute_frame(prev, cur, context.state_before(t), t,
-                                              None if T_star is None else T_star[t])
+                    fa = self.attribute_frame(prev, cur, context.state_before(t), t, t_star)
                     if cache is not None:
-                        cache.put(self, stack, fa)
+                        cache.put(self, stack, fa, t_star)
                 result.frames.append(fa)
         result.seconds = time.perf_counter() - t0
         message = completeness_warning(self.name, result.frames, s.warn_above)

@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import hashlib
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
@@ -20,6 +21,9 @@ class FrameStack:
     frames: range
     size: tuple[int, int]
     data: np.ndarray
+    # running content hashes (see running_hash), computed on first use; ``data`` is not changed
+    # in place after loading (mirrored() makes a new stack), so they stay valid
+    _hashes: list[str] | None = field(default=None, init=False, repr=False, compare=False)
 
     @classmethod
     def load(cls, sequence: KittiSequence, frames: range, size: tuple[int, int],
@@ -31,6 +35,28 @@ class FrameStack:
             data[k] = resize_rgb(sequence.load_rgb(i), (h, w)).transpose(2, 0, 1)
         return cls(sequence=sequence, frames=frames, size=(h, w), data=data)
 
+    def running_hash(self, frame: int) -> str:
+        """sha256 (hex) of the frames from the stack's first frame through sequence frame ``frame``
+        as the network sees them: h_k = sha256(h_{k-1} || shape, dtype || bytes of frame k).
+
+        The attribution of frame t depends on the pair (t-1, t) and, through the LSTM state, on
+        every earlier frame of the stack, so h_t identifies all of its image input; the sequence
+        path does not enter (a copy of the same frames elsewhere has the same hashes)."""
+        if self._hashes is None:
+            h = hashlib.sha256(f"avo-xai FrameStack v1 first={self.frames.start} "
+                               f"step={self.frames.step}".encode()).digest()
+            hashes = []
+            for k in range(len(self.data)):
+                img = np.ascontiguousarray(self.data[k])
+                m = hashlib.sha256(h)
+                m.update(f"{img.shape}{img.dtype.str}".encode())
+                m.update(img.data)
+                h = m.digest()
+                hashes.append(h.hex())
+            self._hashes = hashes
+        k = self.frames.index(frame)  # ValueError for a frame the stack does not hold
+        return self._hashes[k]
+
     def mirrored(self) -> FrameStack:
         """The frames mirrored left-right: the drive through the mirror-image world (see
         :func:`avo_xai.geometry.mirror_poses`)."""
@@ -41,6 +67,15 @@ class FrameStack:
         """Network input (stop-start, 6, H, W) for pairs ending at local frames start..stop-1
         (local frame k >= 1 pairs with k-1)."""
         f = torch.from_numpy(self.data[start - 1:stop]).float().div_(255.0).sub_(0.5)
+        return torch.cat([f[:-1], f[1:]], dim=1)
+
+    def images(self, start: int, stop: int) -> torch.Tensor:
+        """Local frames start..stop-1 as float RGB in [0, 1], (stop-start, 3, H, W)."""
+        return torch.from_numpy(self.data[start:stop]).float().div_(255.0)
+
+    def model_pairs(self, model, start: int, stop: int) -> torch.Tensor:
+        """Like :meth:`pairs`, through ``model.preprocess`` (a model's own normalisation)."""
+        f = model.preprocess(self.images(start - 1, stop))
         return torch.cat([f[:-1], f[1:]], dim=1)
 
     def pair(self, k: int) -> torch.Tensor:
