@@ -132,7 +132,7 @@ def test_training_writes_a_checkpoint_and_resumes(synth_root, tmp_path):
     with pytest.raises(Exception, match="other settings"):
         train(more, out, resume=True, progress=False)
     # same settings but more epochs: resume continues at epoch 2
-    state = torch.load(state_path(out), weights_only=False)
+    state = torch.load(state_path(out), weights_only=True)
     state["settings"]["epochs"] = 2
     torch.save(state, state_path(out))
     second = train(more, out, resume=True, progress=False)
@@ -180,7 +180,7 @@ def test_learned_loss_weighting_trains_resumes_and_reports_the_papers_loss(synth
     assert np.isfinite(h["val_paper_loss"]) and h["val_paper_loss"] != h["val_loss"]
     assert len(h["axis_scales"]) == 6 and h["axis_scales"] != [1.0] * 6  # the variances moved
     assert load_checkpoint(out).provenance["settings"]["loss_weighting"] == "learned"
-    state = torch.load(state_path(out), weights_only=False)
+    state = torch.load(state_path(out), weights_only=True)
     assert torch.equal(torch.exp(0.5 * state["criterion"]["log_var"]).round(decimals=5),
                        torch.tensor(h["axis_scales"]))
     state["settings"]["epochs"] = 2
@@ -224,7 +224,7 @@ def test_ema_training_validates_and_saves_the_averaged_weights(synth_root, tmp_p
                              lr=1e-3, seed=0, threads=1, precision="bf16", ema=0.9)
     out = tmp_path / "ema.pt"
     train(settings, out, progress=False)
-    state = torch.load(state_path(out), weights_only=False)
+    state = torch.load(state_path(out), weights_only=True)
     saved = load_checkpoint(out).state_dict
     averaged = {k.removeprefix("module."): v for k, v in state["ema"].items() if k.startswith("module.")}
     assert set(averaged) == set(saved)

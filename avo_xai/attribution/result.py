@@ -4,6 +4,7 @@ compressed NPZ (one file per frame) plus a JSON index, and reloaded without reco
 from __future__ import annotations
 
 import json
+import zipfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -53,12 +54,21 @@ class FrameAttribution:
 
     @classmethod
     def load(cls, path: Path) -> FrameAttribution:
-        with np.load(path) as z:
-            s = z["scalars"]
-            scale = float(z["scale"])
-            return cls(frame=int(s[0]), prev=z["prev"].astype(np.float32) * scale,
-                       cur=z["cur"].astype(np.float32) * scale, f_input=float(s[1]),
-                       f_baseline=float(s[2]), delta=float(s[3]), steps=int(s[4]), seconds=float(s[5]))
+        """Read a frame written by :meth:`save`; a damaged or foreign file is a :class:`ResultError`."""
+        try:
+            # never unpickle: an object array in a result file is refused, not executed
+            with np.load(path, allow_pickle=False) as z:
+                s = np.asarray(z["scalars"], dtype=np.float64)
+                scale = float(z["scale"])
+                prev, cur = z["prev"].astype(np.float32) * scale, z["cur"].astype(np.float32) * scale
+        except (OSError, ValueError, KeyError, TypeError, EOFError, zipfile.BadZipFile) as err:
+            raise ResultError(f"{path} is not a readable attribution frame ({type(err).__name__}); delete it "
+                              "and rerun avo-xai saliency") from None
+        if s.shape != (6,) or prev.shape != cur.shape or prev.ndim != 3:
+            raise ResultError(f"{path} is not an attribution frame of avo-xai (scalars {s.shape}, maps "
+                              f"{prev.shape} and {cur.shape}); delete it and rerun avo-xai saliency")
+        return cls(frame=int(s[0]), prev=prev, cur=cur, f_input=float(s[1]), f_baseline=float(s[2]),
+                   delta=float(s[3]), steps=int(s[4]), seconds=float(s[5]))
 
 
 @dataclass
@@ -117,10 +127,19 @@ class AttributionResult:
         index = folder / INDEX
         if not index.is_file():
             raise ResultError(f"{folder} holds no attribution result ({INDEX} missing); run avo-xai saliency")
-        meta = json.loads(index.read_text())
-        frames = [FrameAttribution.load(folder / f"{t:06d}.npz") for t in meta.pop("frame_indices")]
-        meta["input_size"] = tuple(meta["input_size"])
-        return cls(frames=frames, **meta)
+        try:
+            meta = json.loads(index.read_text())
+            indices = [int(t) for t in meta.pop("frame_indices")]
+            meta["input_size"] = tuple(meta["input_size"])
+        except (ValueError, KeyError, TypeError, AttributeError) as err:
+            raise ResultError(f"{index} is not an attribution index ({type(err).__name__}); rerun "
+                              "avo-xai saliency") from None
+        frames = [FrameAttribution.load(folder / f"{t:06d}.npz") for t in indices]
+        try:
+            return cls(frames=frames, **meta)
+        except TypeError:
+            raise ResultError(f"{index} has fields that are not those of an attribution result; rerun "
+                              "avo-xai saliency") from None
 
     def _repr_html_(self) -> str:
         c = np.array([f.completeness for f in self.frames]) if self.frames else np.zeros(1)

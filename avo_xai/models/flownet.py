@@ -43,6 +43,10 @@ def flownets_encoder_state(source: str | os.PathLike | dict, model: VONet) -> di
     if not isinstance(state, dict):
         raise CheckpointError(f"{where} holds no state dict; expected FlowNetPytorch's "
                               "{'arch': ..., 'state_dict': {...}} layout")
+    odd = next((k for k, v in state.items() if not isinstance(k, str) or not isinstance(v, torch.Tensor)), None)
+    if odd is not None:
+        raise CheckpointError(f"{where} maps {odd!r} to {type(state[odd]).__name__} {state[odd]!r:.40}, not a "
+                              "tensor; give FlowNetPytorch's flownets_bn weights")
     state = {k.removeprefix("module."): v for k, v in state.items()}
     expected = model.encoder.state_dict()
     missing = sorted(k for k in expected if k not in state)

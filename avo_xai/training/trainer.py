@@ -17,8 +17,14 @@ from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 from avo_xai._fs import atomic_file
 from avo_xai._hardware import cpu_has_native_bf16
 from avo_xai._progress import tqdm
-from avo_xai.errors import AvoXaiError, NumericalError
-from avo_xai.models.checkpoint import save_checkpoint
+from avo_xai.errors import AvoXaiError, CheckpointError, DataError, NumericalError
+from avo_xai.models.checkpoint import (
+    load_checkpoint,
+    load_into,
+    plain,
+    save_checkpoint,
+    target_statistics_problem,
+)
 from avo_xai.models.config import ModelConfig
 from avo_xai.models.vonet import VONet
 from avo_xai.training.data import (
@@ -61,6 +67,7 @@ class TrainSettings:
     weight_warmup: int = 0  # with "learned": epochs on the paper's weights before the precisions learn
 
     def to_dict(self) -> dict:
+        """The settings as plain JSON values (provenance, the training state, resume checks)."""
         d = asdict(self)
         d["config"] = self.config.to_dict()
         d["train_seqs"] = list(self.train_seqs)
@@ -70,7 +77,9 @@ class TrainSettings:
                              ("weight_warmup", 0)):
             if d[key] == default:
                 del d[key]
-        return d
+        # plain JSON values only (no tuples, paths or numpy scalars): the dict goes into weights-only
+        # state and checkpoint files, and --resume compares it with the stored one exactly
+        return json.loads(json.dumps(plain(d)))
 
 
 @dataclass
@@ -116,13 +125,60 @@ def _validate(model: VONet, criteria: list[torch.nn.Module], data: list[Sequence
 def train(settings: TrainSettings, out: str | os.PathLike, resume: bool = False,
           progress: bool = True) -> TrainResult:
     """Train and write the best model (by validation loss) to ``out``."""
-    out = Path(out)
+    run = _set_up(settings, Path(out), resume, progress)
+    if run.state is not None:
+        _resume(run, run.state)
+    # a fresh run overwrites an existing checkpoint and state; --resume continues instead
+    stopped_early = False
+    for epoch in range(run.start_epoch, settings.epochs):
+        running = _train_epoch(run, epoch)
+        if _validate_and_save(run, epoch, running):
+            stopped_early = True
+            break
+    return _finish(run, stopped_early)
+
+
+@dataclass
+class _Run:
+    """What the steps of one training run share: data, model, optimiser and the counters."""
+
+    settings: TrainSettings
+    out: Path
+    spath: Path
+    progress: bool
+    t_start: float
+    encoder_dtype: torch.dtype | None
+    data: list[SequenceData]
+    sampler: WindowSampler
+    mean: np.ndarray
+    cov: np.ndarray
+    model: VONet
+    averaged: AveragedModel | None
+    kept: torch.nn.Module
+    criterion: torch.nn.Module
+    criteria: list[torch.nn.Module]
+    opt: torch.optim.Optimizer
+    sched: torch.optim.lr_scheduler.LRScheduler | None
+    provenance: dict
+    flip_rng: np.random.Generator
+    state: dict | None  # the training state to resume from
+    start_epoch: int = 0
+    best: float = float("inf")
+    best_epoch: int = -1
+    since_best: int = 0
+    history: list[dict] = field(default_factory=list)
+
+
+def _set_up(settings: TrainSettings, out: Path, resume: bool, progress: bool) -> _Run:
+    """Data, split, target statistics, model (with initial weights), loss, optimiser, schedule."""
     t_start = time.perf_counter()
     encoder_dtype = _encoder_dtype(settings.precision)  # refuse a bad value before loading the data
     if encoder_dtype is torch.bfloat16 and cpu_has_native_bf16() is False:
         warnings.warn("--precision bf16 on a CPU without AMX or AVX512-BF16: autocast emulates bfloat16 "
                       "there and training runs many times slower (13x measured); use --precision fp32",
-                      stacklevel=2)
+                      stacklevel=3)
+    # the state is read before the data, so that a bad file fails at once
+    state = _read_resume_state(settings, state_path(out)) if resume else None
     torch.set_num_threads(settings.threads or os.cpu_count() or 1)
     torch.manual_seed(settings.seed)
     size = tuple(settings.config.input_size)
@@ -132,24 +188,14 @@ def train(settings: TrainSettings, out: str | os.PathLike, resume: bool = False,
                             settings.batch_size, settings.val_fraction, seed=settings.seed, skip=settings.skip)
     train_targets = np.concatenate([d.xi_star[m] for d, m in zip(data, sampler.train_mask)])
     mean, cov = target_statistics(train_targets)
+    # the checkpoint would refuse these statistics on load: say so before training, not after
+    problem = target_statistics_problem(mean, cov)
+    if problem:
+        raise DataError(f"the training targets of sequences {', '.join(settings.train_seqs)} in "
+                        f"{settings.data_root} cannot define the paper's loss: they have {problem}; train "
+                        "on sequences with motion on every axis")
     model = VONet(settings.arch, settings.config)
-    init_info = None
-    if settings.init and not resume:
-        from avo_xai.models.checkpoint import load_checkpoint, load_into
-
-        init_ckpt = load_checkpoint(settings.init)
-        # another architecture or configuration is an error; another input size is a fine-tune
-        load_into(model, init_ckpt, any_input_size=True)
-        prov = init_ckpt.provenance
-        before = prov.get("settings") or {}
-        split = ("seed", "val_fraction", "train_seqs", "data_root", "extra_roots")
-        if any(before.get(k, []) != settings.to_dict().get(k, []) for k in split):
-            warnings.warn(f"{settings.init} was trained with another validation split (seed, "
-                          "val_fraction, train_seqs or data differ): the validation loss of this run "
-                          "includes frames that model trained on", stacklevel=2)
-        init_info = {"path": str(settings.init), "sha256": init_ckpt.sha256, "epochs": prov.get("epochs"),
-                     "training_seconds": prov.get("training_seconds"), "settings": prov.get("settings"),
-                     "init": prov.get("init")}
+    init_info = _initial_weights(model, settings) if settings.init and not resume else None
     # after the initial weights: the head works in units of this run's training targets
     model.set_target_statistics(torch.as_tensor(mean), torch.as_tensor(np.sqrt(np.diag(cov))))
     model.to(memory_format=torch.channels_last)  # about 1.5x faster convolutions on CPUs
@@ -171,105 +217,198 @@ def train(settings: TrainSettings, out: str | os.PathLike, resume: bool = False,
     opt = torch.optim.Adam(groups, lr=settings.lr)
     sched = (torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=settings.epochs, eta_min=0.05 * settings.lr)
              if settings.lr_decay else None)
-    start_epoch, best, best_epoch, since_best, history = 0, float("inf"), -1, 0, []
-    spath = state_path(out)
-    if resume:
-        if not spath.is_file():
-            raise AvoXaiError(f"nothing to resume: {spath} does not exist; drop --resume to start afresh")
-        state = torch.load(spath, map_location="cpu", weights_only=False)
-        if state["settings"] != settings.to_dict():
-            raise AvoXaiError(f"{spath} was written with other settings; resume with the same options "
-                              "or drop --resume")
-        model.load_state_dict(state["model"])
-        if state.get("criterion"):
-            criterion.load_state_dict(state["criterion"])
-        if averaged is not None:
-            averaged.load_state_dict(state["ema"])
-        opt.load_state_dict(state["optimizer"])
-        if sched is not None and state.get("scheduler"):
-            sched.load_state_dict(state["scheduler"])
-        start_epoch, best, best_epoch = state["epoch"], state["best"], state["best_epoch"]
-        since_best, history = state["since_best"], state["history"]
-        if history:  # seconds count the whole run, across interruptions
-            t_start -= history[-1]["seconds"]
-        torch.set_rng_state(state["torch_rng"])
-    elif spath.exists() or out.exists():
-        pass  # a fresh run overwrites; --resume continues instead
     provenance = {
         "data": settings.data_label, "data_root": settings.data_root, "train_seqs": list(settings.train_seqs),
         "extra_roots": list(settings.extra_roots),
         "n_train_pairs": sampler.n_train_pairs, "n_val_pairs": sampler.n_val_pairs,
         "settings": settings.to_dict(), "init": init_info,
     }
-    flip_rng = np.random.default_rng(settings.seed + 7)
-    stopped_early = False
-    for epoch in range(start_epoch, settings.epochs):
-        model.train()
-        # learned precisions wait until the network reads every axis: started at once, they settle on
-        # the first axes it learns (speed, pitch) and the weight leaves yaw before it is learned
-        for p in criterion.parameters():
-            p.requires_grad_(epoch >= settings.weight_warmup)
-        batches = sampler.train_batches(settings.seed * 100003 + epoch,
+    return _Run(settings=settings, out=out, spath=state_path(out), progress=progress, t_start=t_start,
+                encoder_dtype=encoder_dtype, data=data, sampler=sampler, mean=mean, cov=cov, model=model,
+                averaged=averaged, kept=kept, criterion=criterion, criteria=criteria, opt=opt, sched=sched,
+                provenance=provenance, flip_rng=np.random.default_rng(settings.seed + 7), state=state)
+
+
+def _initial_weights(model: VONet, settings: TrainSettings) -> dict:
+    """Fine-tune: copy the ``settings.init`` checkpoint's weights into ``model``; returns its record."""
+    init_ckpt = load_checkpoint(settings.init)
+    # another architecture or configuration is an error; another input size is a fine-tune
+    load_into(model, init_ckpt, any_input_size=True)
+    prov = init_ckpt.provenance
+    before = prov.get("settings") or {}
+    split = ("seed", "val_fraction", "train_seqs", "data_root", "extra_roots")
+    if any(before.get(k, []) != settings.to_dict().get(k, []) for k in split):
+        warnings.warn(f"{settings.init} was trained with another validation split (seed, "
+                      "val_fraction, train_seqs or data differ): the validation loss of this run "
+                      "includes frames that model trained on", stacklevel=4)
+    return {"path": str(settings.init), "sha256": init_ckpt.sha256, "epochs": prov.get("epochs"),
+            "training_seconds": prov.get("training_seconds"), "settings": prov.get("settings"),
+            "init": prov.get("init")}
+
+
+#: what every training state holds, with the types the trainer reads back
+_STATE_FIELDS: dict[str, tuple[type, ...]] = {
+    "settings": (dict,), "model": (dict,), "optimizer": (dict,), "epoch": (int,), "best": (int, float),
+    "best_epoch": (int,), "since_best": (int,), "history": (list,), "torch_rng": (torch.Tensor,),
+}
+#: parts that only some runs have (a schedule, a moving average, learned loss weights)
+_STATE_OPTIONAL: dict[str, tuple[type, ...]] = {
+    "scheduler": (dict, type(None)), "ema": (dict, type(None)), "criterion": (dict, type(None)),
+}
+_AFRESH = "delete it and start afresh without --resume"
+_KIND = {dict: "a dict", list: "a list", int: "an integer", float: "a number", torch.Tensor: "a tensor"}
+
+
+def _a_kind(value: object) -> str:
+    """'a list', 'an int': the type of ``value`` for a message."""
+    name = type(value).__name__
+    return f"{'an' if name[0] in 'aeiou' else 'a'} {name}"
+
+
+def read_state(spath: str | os.PathLike) -> dict:
+    """The training state in ``spath``, loaded weights-only (tensors and plain values; no code runs).
+
+    Raises :class:`CheckpointError` for a damaged or foreign file."""
+    spath = Path(spath)
+    try:
+        state = torch.load(spath, map_location="cpu", weights_only=True)
+    except Exception as err:  # zip, pickle and torch errors alike; weights-only refusals too
+        raise CheckpointError(f"{spath} is not a readable training state ({type(err).__name__}: it is damaged "
+                              f"or holds objects other than tensors and plain values); {_AFRESH}") from None
+    if not isinstance(state, dict):
+        raise CheckpointError(f"{spath} is not an avo-xai training state (it holds {_a_kind(state)}, "
+                              f"not a dict); {_AFRESH}")
+    missing = [k for k in _STATE_FIELDS if k not in state]
+    if missing:
+        raise CheckpointError(f"{spath} is not a complete avo-xai training state (no {', '.join(missing)}); "
+                              f"{_AFRESH}")
+    for key, types in (_STATE_FIELDS | _STATE_OPTIONAL).items():
+        value = state.get(key)
+        if key in state and (not isinstance(value, types) or isinstance(value, bool) and bool not in types):
+            wanted = _KIND[float] if float in types else _KIND[types[0]]
+            raise CheckpointError(f"{spath}: '{key}' of the training state is {_a_kind(value)}, not "
+                                  f"{wanted}; {_AFRESH}")
+    if not all(isinstance(h, dict) and isinstance(h.get("seconds"), (int, float)) for h in state["history"]):
+        raise CheckpointError(f"{spath}: the history of the training state is not a list of epoch records; "
+                              f"{_AFRESH}")
+    return state
+
+
+def _read_resume_state(settings: TrainSettings, spath: Path) -> dict:
+    """The state to resume from; it must exist and have been written with these settings."""
+    if not spath.is_file():
+        raise AvoXaiError(f"nothing to resume: {spath} does not exist; drop --resume to start afresh")
+    state = read_state(spath)
+    if state["settings"] != settings.to_dict():
+        raise AvoXaiError(f"{spath} was written with other settings; resume with the same options "
+                          "or drop --resume")
+    return state
+
+
+def _resume(run: _Run, state: dict) -> None:
+    """Continue from the state beside the checkpoint: weights, optimiser, schedule, counters, RNG."""
+    spath = run.spath
+    parts = [("model", run.model, state["model"]), ("criterion", run.criterion, state.get("criterion")),
+             ("ema", run.averaged, state.get("ema")), ("optimizer", run.opt, state["optimizer"]),
+             ("scheduler", run.sched, state.get("scheduler"))]
+    for name, target, saved in parts:
+        if target is None or (not saved and name in ("criterion", "scheduler")):
+            continue
+        try:
+            target.load_state_dict(saved)
+        except Exception as err:  # missing or misshapen tensors, another optimiser layout
+            raise CheckpointError(f"{spath}: the saved {name} does not fit this run ({type(err).__name__}); "
+                                  f"{_AFRESH}") from None
+    run.start_epoch, run.best, run.best_epoch = state["epoch"], state["best"], state["best_epoch"]
+    run.since_best, run.history = state["since_best"], state["history"]
+    if run.history:  # seconds count the whole run, across interruptions
+        run.t_start -= run.history[-1]["seconds"]
+    try:
+        torch.set_rng_state(state["torch_rng"])
+    except Exception as err:  # not a generator state (another dtype or size)
+        raise CheckpointError(f"{spath}: the saved random generator state is unusable ({type(err).__name__}); "
+                              f"{_AFRESH}") from None
+
+
+def _train_epoch(run: _Run, epoch: int) -> float | None:
+    """One pass over the training windows; returns the smoothed training loss."""
+    settings, model, criterion = run.settings, run.model, run.criterion
+    model.train()
+    # learned precisions wait until the network reads every axis: started at once, they settle on
+    # the first axes it learns (speed, pitch) and the weight leaves yaw before it is learned
+    for p in criterion.parameters():
+        p.requires_grad_(epoch >= settings.weight_warmup)
+    batches = run.sampler.train_batches(settings.seed * 100003 + epoch,
                                         max_len=settings.min_len if epoch < settings.len_warmup else None)
-        running = None
-        bar = tqdm(batches, desc=f"{settings.arch} epoch {epoch + 1}/{settings.epochs}", unit="batch",
-                   disable=not progress, leave=False)
-        for windows in bar:
-            flip = flip_rng.random(len(windows)) < settings.flip
-            pairs, T = make_batch(data, windows, flip if settings.flip > 0 else None)
-            xi, _ = model(pairs, encoder_dtype=encoder_dtype)
-            loss = criterion(xi, T).mean()
-            if not torch.isfinite(loss):
-                raise NumericalError(f"training loss became {float(loss)} at epoch {epoch + 1}; lower --lr "
-                                     f"or resume from {spath} with other settings")
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            if averaged is not None:
-                averaged.update_parameters(model)
-            value = loss.item()
-            running = value if running is None else 0.95 * running + 0.05 * value
-            bar.set_postfix(loss=f"{running:.3f}")
-        bar.close()
-        if sched is not None:
-            sched.step()
-        val, *val_paper = _validate(kept, criteria, data, sampler.val_batches())
-        history.append({"epoch": epoch + 1, "train_loss": running, "val_loss": val,
+    running = None
+    bar = tqdm(batches, desc=f"{settings.arch} epoch {epoch + 1}/{settings.epochs}", unit="batch",
+               disable=not run.progress, leave=False)
+    for windows in bar:
+        flip = run.flip_rng.random(len(windows)) < settings.flip
+        pairs, T = make_batch(run.data, windows, flip if settings.flip > 0 else None)
+        xi, _ = model(pairs, encoder_dtype=run.encoder_dtype)
+        loss = criterion(xi, T).mean()
+        if not torch.isfinite(loss):
+            raise NumericalError(f"training loss became {float(loss)} at epoch {epoch + 1}; lower --lr "
+                                 f"or resume from {run.spath} with other settings")
+        run.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        run.opt.step()
+        if run.averaged is not None:
+            run.averaged.update_parameters(model)
+        value = loss.item()
+        running = value if running is None else 0.95 * running + 0.05 * value
+        bar.set_postfix(loss=f"{running:.3f}")
+    bar.close()
+    if run.sched is not None:
+        run.sched.step()
+    return running
+
+
+def _validate_and_save(run: _Run, epoch: int, running: float | None) -> bool:
+    """Validate, keep the best checkpoint, write the resumable state; True when patience ran out."""
+    settings, criterion = run.settings, run.criterion
+    val, *val_paper = _validate(run.kept, run.criteria, run.data, run.sampler.val_batches())
+    run.history.append({"epoch": epoch + 1, "train_loss": running, "val_loss": val,
                         **({"val_paper_loss": val_paper[0]} if val_paper else {}),
                         **({"axis_scales": criterion.axis_scales()} if hasattr(criterion, "axis_scales") else {}),
-                        "seconds": round(time.perf_counter() - t_start, 1)})
-        improved = val < best
-        if improved:
-            best, best_epoch, since_best = val, epoch + 1, 0
-            save_checkpoint(out, kept, mean, cov, provenance | {
-                "epochs": epoch + 1, "best_epoch": best_epoch, "val_loss": best, "history": history})
-        else:
-            since_best += 1
-        if progress:
-            tqdm.write(f"epoch {epoch + 1}: train {running:.4f}  val {val:.4f}"
-                       + (f" (paper's loss {val_paper[0]:.4f})" if val_paper else "") + ("  (best)" if improved else ""))
-        with atomic_file(spath, "wb") as fh:
-            torch.save({"settings": settings.to_dict(), "model": model.state_dict(), "optimizer": opt.state_dict(),
-                        "scheduler": sched.state_dict() if sched is not None else None,
-                        "ema": averaged.state_dict() if averaged is not None else None,
-                        "criterion": criterion.state_dict(),
-                        "epoch": epoch + 1, "best": best, "best_epoch": best_epoch, "since_best": since_best,
-                        "history": history, "torch_rng": torch.get_rng_state()}, fh)
-        if since_best >= settings.patience:
-            stopped_early = True
-            break
-    if best_epoch < 0:
-        raise AvoXaiError(f"no epoch was run (the state in {spath} is already at epoch {start_epoch}); "
+                        "seconds": round(time.perf_counter() - run.t_start, 1)})
+    improved = val < run.best
+    if improved:
+        run.best, run.best_epoch, run.since_best = val, epoch + 1, 0
+        save_checkpoint(run.out, run.kept, run.mean, run.cov, run.provenance | {
+            "epochs": epoch + 1, "best_epoch": run.best_epoch, "val_loss": run.best, "history": run.history})
+    else:
+        run.since_best += 1
+    if run.progress:
+        tqdm.write(f"epoch {epoch + 1}: train {running:.4f}  val {val:.4f}"
+                   + (f" (paper's loss {val_paper[0]:.4f})" if val_paper else "") + ("  (best)" if improved else ""))
+    # tensors and plain values only, so that --resume can load it weights-only (the optimiser and
+    # schedule hold the learning rate as given, which may be a numpy scalar)
+    with atomic_file(run.spath, "wb") as fh:
+        torch.save({"settings": settings.to_dict(), "model": run.model.state_dict(),
+                    "optimizer": plain(run.opt.state_dict()),
+                    "scheduler": plain(run.sched.state_dict()) if run.sched is not None else None,
+                    "ema": run.averaged.state_dict() if run.averaged is not None else None,
+                    "criterion": criterion.state_dict(),
+                    "epoch": epoch + 1, "best": run.best, "best_epoch": run.best_epoch,
+                    "since_best": run.since_best, "history": run.history, "torch_rng": torch.get_rng_state()}, fh)
+    return run.since_best >= settings.patience
+
+
+def _finish(run: _Run, stopped_early: bool) -> TrainResult:
+    """Rewrite the best checkpoint with the whole run's record; write the history beside it."""
+    if run.best_epoch < 0:
+        raise AvoXaiError(f"no epoch was run (the state in {run.spath} is already at epoch {run.start_epoch}); "
                           "raise --epochs to continue")
     # the final provenance records the whole run, not only the epochs up to the best one
-    from avo_xai.models.checkpoint import load_checkpoint
-
-    ckpt = load_checkpoint(out)
-    model.load_state_dict(ckpt.state_dict)
-    sha = save_checkpoint(out, model, mean, cov, ckpt.provenance | {
+    ckpt = load_checkpoint(run.out)
+    run.model.load_state_dict(ckpt.state_dict)
+    history = run.history
+    sha = save_checkpoint(run.out, run.model, run.mean, run.cov, ckpt.provenance | {
         "epochs": len(history), "history": history, "stopped_early": stopped_early,
-        "training_seconds": round(time.perf_counter() - t_start, 1)})
-    (out.with_name(out.name + ".history.json")).write_text(json.dumps(history, indent=1))
-    return TrainResult(checkpoint=out, sha256=sha, epochs_run=len(history), best_epoch=best_epoch,
-                       best_val_loss=best, seconds=time.perf_counter() - t_start, history=history,
+        "training_seconds": round(time.perf_counter() - run.t_start, 1)})
+    (run.out.with_name(run.out.name + ".history.json")).write_text(json.dumps(history, indent=1))
+    return TrainResult(checkpoint=run.out, sha256=sha, epochs_run=len(history), best_epoch=run.best_epoch,
+                       best_val_loss=run.best, seconds=time.perf_counter() - run.t_start, history=history,
                        stopped_early=stopped_early)
