@@ -1,13 +1,34 @@
-"""Atomic file and folder output: a failed run never leaves a half-written result."""
+"""Safe file and folder output.
+
+* :func:`atomic_file` and :func:`atomic_dir` write to a temporary sibling and rename it into
+  place at the end, so a failed run never leaves a half-written result.
+* :func:`check_output_dir` and :func:`check_output_file` are the checks every command runs on
+  its ``--out`` before any work: the output must be writable, must not be, contain or lie inside
+  an input, and an existing folder is replaced only when it is an earlier avo-xai result.
+  :func:`atomic_dir` repeats the replace rule when it renames, so the library API cannot delete
+  a folder that is not an avo-xai result either.
+* Temporary folders carry their owner (process id and host) in their name, so that the ones a
+  killed process left behind are recognised and removed by the next write of the same output.
+"""
 
 from __future__ import annotations
 
 import contextlib
+import errno
 import os
+import re
+import secrets
 import shutil
+import socket
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from pathlib import Path
+
+from avo_xai.errors import OutputError
+
+# errors of the storage itself (full, read-only, failing), not of the code that writes: raised
+# inside a writing block, they are reported as one line naming the output
+_STORAGE_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EIO, errno.EFBIG}
 
 
 def _umask() -> int:
@@ -16,45 +37,296 @@ def _umask() -> int:
     return mask
 
 
+def _host() -> str:
+    """This machine's name as it appears in temporary folder names (letters, digits, dashes)."""
+    return re.sub(r"[^A-Za-z0-9-]", "-", socket.gethostname())[:40] or "host"
+
+
+def _owner() -> str:
+    return f"{os.getpid()}@{_host()}"
+
+
+# what follows ".NAME." in the name of a temporary folder of output NAME:
+#   PID@HOST.RANDOM.partial  the folder being written (atomic_dir's mkdtemp)
+#   old-PID@HOST.RANDOM      the previous result, moved aside while the new one is renamed in
+_PARTIAL_RE = re.compile(r"(\d+)@([A-Za-z0-9-]+)\.[A-Za-z0-9_]+\.partial")
+_OLD_RE = re.compile(r"old-(\d+)@([A-Za-z0-9-]+)\.[A-Za-z0-9_]+")
+_LEGACY_OLD_RE = re.compile(r"old-(\d+)()")  # the name before owners carried a host
+
+
+def _reason(err: OSError) -> str:
+    where = f"{err.filename}: " if err.filename else ""
+    return f"{where}{err.strerror or err}"
+
+
+def _normalise(path: str | os.PathLike) -> Path:
+    """An absolute path with symbolic links resolved, so that '.', '..' and links compare equal."""
+    return Path(os.path.abspath(Path(path).expanduser())).resolve()
+
+
+def _pid_alive(pid: int) -> bool:
+    if pid <= 0:
+        return True  # not a process id we wrote: never treat it as dead
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True  # alive, owned by another user
+    except OSError:
+        return True
+    return True
+
+
+def remove_stale_partials(path: str | os.PathLike) -> list[Path]:
+    """Remove the temporary folders of output ``path`` that a killed process left beside it.
+
+    Only ``.NAME.PID@HOST.*.partial`` and ``.NAME.old-PID@HOST.*`` folders whose host is this
+    machine and whose process no longer exists are touched (also ``.NAME.old-PID``, the name
+    earlier versions gave the previous result, whose host is taken to be this one); those of live
+    processes, of other hosts (a shared file system) and of unknown owners stay. A previous
+    result moved aside by a process killed before it renamed the new one in is put back at
+    ``path`` when nothing is there, not removed. Returns the folders removed.
+    """
+    path = _normalise(path)
+    prefix, host, removed = f".{path.name}.", _host(), []
+    try:
+        entries = sorted(path.parent.iterdir(), key=lambda e: ".old-" not in e.name)  # old ones first
+    except OSError:
+        return removed
+    for entry in entries:
+        if not entry.name.startswith(prefix) or entry.is_symlink() or not entry.is_dir():
+            continue
+        rest = entry.name[len(prefix):]
+        match = _PARTIAL_RE.fullmatch(rest) or _OLD_RE.fullmatch(rest) or _LEGACY_OLD_RE.fullmatch(rest)
+        if match is None or (match.group(2) or host) != host or _pid_alive(int(match.group(1))):
+            continue
+        if rest.startswith("old-") and not (path.exists() or path.is_symlink()):
+            try:
+                os.replace(entry, path)  # the only copy of the previous result: restore it
+                continue
+            except OSError:
+                if not path.exists():
+                    continue  # could not restore it: keep it rather than lose it
+        shutil.rmtree(entry, ignore_errors=True)
+        if not entry.exists():
+            removed.append(entry)
+    return removed
+
+
+def _relation(out: Path, other: Path) -> str | None:
+    """How ``out`` relates to the input ``other``: 'is', 'contains', 'lies inside' or None."""
+    if out == other:
+        return "is"
+    if out in other.parents:
+        return "contains"
+    if not other.is_file() and other in out.parents:  # a missing input folder (a cache) counts too
+        return "lies inside"
+    return None
+
+
+def _check_inputs(out: Path, inputs: Sequence[str | os.PathLike | None], what: str) -> None:
+    for given in inputs:
+        if given is None or not str(given).strip():
+            continue
+        other = _normalise(given)
+        rel = _relation(out, other)
+        if rel is not None:
+            raise OutputError(f"{what} {out} {rel} {other}, an input of this run; writing there would destroy "
+                              "input data: give an output path apart from the inputs")
+
+
+def _check_replaceable(path: Path, kind: str | None, what: str) -> None:
+    """Refuse to replace ``path`` unless it is missing, an empty folder, or an avo-xai result
+    (of ``kind``, when given)."""
+    from avo_xai.results import MANIFEST, result_kind
+
+    if not path.exists() and not path.is_symlink():
+        return
+    if not path.is_dir():
+        raise OutputError(f"{what} {path} is a file, not a folder; give a new folder for the results")
+    try:
+        empty = next(path.iterdir(), None) is None
+    except OSError as err:
+        raise OutputError(f"{what} {path} cannot be read ({_reason(err)}); give a new folder for the results") from None
+    if empty:
+        return
+    found = result_kind(path)
+    if found is None:
+        has = "whose manifest.json is not an avo-xai manifest" if (path / MANIFEST).exists() else \
+            f"without a {MANIFEST}"
+        raise OutputError(f"{what} {path} is a non-empty folder {has}, so not an avo-xai result that may be "
+                          "replaced; give a new or empty folder, or remove this one yourself")
+    if kind is not None and found != kind:
+        raise OutputError(f"{what} {path} holds a {found} result, which a {kind} run does not replace; give "
+                          "another folder, or remove this one yourself")
+
+
+def _probe_writable(folder: Path, out: Path, what: str) -> None:
+    """Create and remove a temporary file in ``folder``: the only sure test (root ignores modes;
+    read-only mounts and immutable folders refuse even root)."""
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".avo-xai-write-test.", dir=folder)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as err:  # the probe's own name would only confuse: give the reason alone
+        raise OutputError(f"{what} {out} cannot be written ({err.strerror or err}); give a writable "
+                          "location") from None
+
+
+def _prepare_parent(out: Path, what: str) -> None:
+    if out.parent == out:
+        raise OutputError(f"{what} {out} is the root of the file system; give a new folder for the results")
+    blocker = next((a for a in out.parents if a.exists() and not a.is_dir()), None)
+    if blocker is not None:  # mkdir would say "File exists", which hides the cause
+        raise OutputError(f"{what} {out} cannot be created: {blocker} is a file, not a folder; give a writable "
+                          "location")
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise OutputError(f"{what} {out} cannot be created ({_reason(err)}); give a writable location") from None
+    _probe_writable(out.parent, out, what)
+
+
+def check_output_dir(out: str | os.PathLike, inputs: Sequence[str | os.PathLike | None] = (),
+                     kind: str | None = None, what: str = "--out") -> Path:
+    """Check a result folder before any work; returns it as an absolute path.
+
+    Raises :class:`OutputError` (one line naming the path) when ``out`` is, contains or lies
+    inside one of ``inputs`` (data roots, mask folders, checkpoint files, caches), is or contains
+    the current folder, is a file, is a non-empty folder that is not an avo-xai result (of
+    ``kind``, when given), or cannot be written. First removes the temporary folders that killed
+    runs left beside ``out`` (see :func:`remove_stale_partials`); creates the parent folder.
+    """
+    path = _normalise(out)
+    remove_stale_partials(path)  # first: it may put a previous result back at path
+    _check_inputs(path, inputs, what)
+    cwd = _normalise(os.getcwd())
+    if path == cwd or path in cwd.parents:
+        raise OutputError(f"{what} {out} is {'' if path == cwd else 'above '}the current folder {cwd}, which a new "
+                          "result would replace; give a new folder, e.g. runs/NAME")
+    _check_replaceable(path, kind, what)
+    _prepare_parent(path, what)
+    if path.is_dir():
+        _probe_writable(path, path, what)  # an immutable folder cannot be renamed away either
+    return path
+
+
+def check_output_file(out: str | os.PathLike, inputs: Sequence[str | os.PathLike | None] = (),
+                      what: str = "--out") -> Path:
+    """Check a single output file before any work; returns it as an absolute path.
+
+    Raises :class:`OutputError` when ``out`` is one of the input files (also through a link),
+    lies inside an input folder, is a folder, or its folder cannot be written.
+    """
+    path = _normalise(out)
+    for given in inputs:
+        if given is None or not str(given).strip():
+            continue
+        other = _normalise(given)
+        same = path == other
+        if not same and path.exists() and other.exists():
+            with contextlib.suppress(OSError):
+                same = os.path.samefile(path, other)
+        if same:
+            raise OutputError(f"{what} {out} is the input file {other}; writing it would destroy that input: "
+                              "give another file name")
+        if not other.is_file() and other in path.parents:
+            raise OutputError(f"{what} {out} lies inside {other}, an input of this run; give an output path "
+                              "apart from the inputs")
+    if path.is_dir():
+        raise OutputError(f"{what} {out} is a folder; give a file name")
+    _prepare_parent(path, what)
+    return path
+
+
 @contextlib.contextmanager
 def atomic_file(path: str | os.PathLike, mode: str = "w", **open_kwargs) -> Iterator:
-    """Open a temporary sibling of ``path`` for writing; rename it over ``path`` on success."""
+    """Open a temporary sibling of ``path`` for writing; rename it over ``path`` on success.
+
+    A location that cannot be written (read-only, full, under a regular file) raises
+    :class:`OutputError` naming ``path`` instead of a bare ``OSError``.
+    """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
     try:
-        with open(tmp, mode, **open_kwargs) as fh:
-            yield fh
-        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp's 0600 would hide results from other users
-        os.replace(tmp, path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+        os.close(fd)
+    except OSError as err:
+        raise OutputError(f"cannot write {path} ({_reason(err)}); give a writable location") from None
+    try:
+        try:
+            with open(tmp, mode, **open_kwargs) as fh:
+                yield fh
+        except OSError as err:
+            if err.errno not in _STORAGE_ERRNOS:
+                raise
+            raise OutputError(f"cannot write {path} ({_reason(err)}); give a writable location") from None
+        try:
+            os.chmod(tmp, 0o666 & ~_umask())  # mkstemp's 0600 would hide results from other users
+            os.replace(tmp, path)
+        except OSError as err:
+            raise OutputError(f"cannot write {path} ({_reason(err)}); give a writable location") from None
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
         raise
 
 
+def _new_kind(tmp: Path) -> str | None:
+    from avo_xai.results import result_kind
+
+    return result_kind(tmp)
+
+
 @contextlib.contextmanager
-def atomic_dir(path: str | os.PathLike, overwrite: bool = True) -> Iterator[Path]:
+def atomic_dir(path: str | os.PathLike, overwrite: bool = True, what: str = "output folder") -> Iterator[Path]:
     """Yield a temporary sibling folder of ``path``; move it to ``path`` when the block succeeds.
 
-    On failure the temporary folder is removed and an existing ``path`` is left untouched.
+    On failure the temporary folder is removed and an existing ``path`` is left untouched. An
+    existing ``path`` is replaced only when it is empty or an avo-xai result (with a
+    ``manifest.json``) of the kind the new folder's manifest names; anything else raises
+    :class:`OutputError`, before the block runs and again at the rename.
     """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent))
+    path = _normalise(path)
+    remove_stale_partials(path)  # first: it may put a previous result back at path
+    _check_replaceable(path, None, what)
+    _prepare_parent(path, what)
     try:
-        yield tmp
-        os.chmod(tmp, 0o777 & ~_umask())  # mkdtemp makes 0700
-        if path.exists():
+        tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.{_owner()}.", suffix=".partial", dir=path.parent))
+    except OSError as err:
+        raise OutputError(f"{what} {path} cannot be written ({_reason(err)}); give a writable location") from None
+    try:
+        try:
+            yield tmp
+        except OSError as err:
+            if err.errno not in _STORAGE_ERRNOS:
+                raise
+            raise OutputError(f"{what} {path} cannot be written ({_reason(err)}); give a writable location") from None
+        if path.exists() or path.is_symlink():
             if not overwrite:
-                raise FileExistsError(path)
-            old = path.with_name(f".{path.name}.old-{os.getpid()}")
-            os.replace(path, old)
-            os.replace(tmp, path)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(tmp, path)
+                raise OutputError(f"{what} {path} exists; give a new folder")
+            _check_replaceable(path, _new_kind(tmp), what)  # it may have changed while the block ran
+        try:
+            _move_into_place(tmp, path)
+        except OSError as err:
+            raise OutputError(f"{what} {path} cannot be written ({_reason(err)}); give a writable location") from None
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+
+
+def _move_into_place(tmp: Path, path: Path) -> None:
+    os.chmod(tmp, 0o777 & ~_umask())  # mkdtemp makes 0700
+    if not (path.exists() or path.is_symlink()):
+        # a folder created meanwhile is replaced only if empty: rename refuses a non-empty one
+        os.replace(tmp, path)
+        return
+    old = path.with_name(f".{path.name}.old-{_owner()}.{secrets.token_hex(4)}")
+    os.replace(path, old)
+    try:
+        os.replace(tmp, path)
+    except BaseException:
+        os.replace(old, path)  # put the previous result back
+        raise
+    shutil.rmtree(old, ignore_errors=True)

@@ -29,5 +29,10 @@ class ResultError(AvoXaiError):
     """A result folder is missing, incomplete or of the wrong kind."""
 
 
+class OutputError(ResultError):
+    """An output path cannot be written, or writing it would destroy something that is not an
+    avo-xai result (an input, a foreign folder)."""
+
+
 class NumericalError(AvoXaiError):
     """A computation produced NaN or infinity."""

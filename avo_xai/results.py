@@ -17,6 +17,9 @@ from avo_xai._hardware import cpu_has_native_bf16, cpu_name
 from avo_xai.errors import ResultError
 
 MANIFEST = "manifest.json"
+# every kind of folder avo-xai writes with a manifest; only these may be replaced by a new run
+# (``report`` is the folder of PNG sheets of ``avo-xai report --format png``)
+RESULT_KINDS = ("saliency", "loss", "consistency", "evaluate", "report")
 PACKAGES = ("torch", "captum", "numpy", "pandas", "opencv-python-headless", "matplotlib", "onnxruntime",
             "onnx", "jinja2", "click")
 
@@ -74,9 +77,24 @@ def read_manifest(folder: str | Path, kinds: tuple[str, ...] | None = None) -> d
     except json.JSONDecodeError as err:
         raise ResultError(f"{path} is not valid JSON ({err.msg}, line {err.lineno}); rerun the command "
                           "that wrote it") from None
+    if not isinstance(manifest, dict):
+        raise ResultError(f"{path} holds a JSON {type(manifest).__name__}, not the object of an avo-xai "
+                          "manifest; rerun the command that wrote it")
     if kinds and manifest.get("kind") not in kinds:
         raise ResultError(f"{folder} holds a {manifest.get('kind')!r} result, not one of {', '.join(kinds)}")
     return manifest
+
+
+def result_kind(folder: str | Path) -> str | None:
+    """The kind of the avo-xai result in ``folder``, or None when it is not one (no manifest, a
+    manifest that does not parse, or one that names no kind avo-xai writes). Never raises for
+    a bad folder: callers use it to decide whether a folder may be replaced."""
+    try:
+        manifest = json.loads((Path(folder) / MANIFEST).read_text())
+    except (OSError, UnicodeDecodeError, ValueError):
+        return None
+    kind = manifest.get("kind") if isinstance(manifest, dict) else None
+    return kind if kind in RESULT_KINDS else None
 
 
 def checkpoint_record(ckpt) -> dict:

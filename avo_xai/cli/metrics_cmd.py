@@ -7,7 +7,7 @@ from pathlib import Path
 
 import click
 
-from avo_xai._fs import atomic_file
+from avo_xai._fs import atomic_file, check_output_file
 from avo_xai.evaluation.alignment import ALIGN_MODES
 from avo_xai.evaluation.metrics import OdometryMetrics, evaluate_pose_files
 
@@ -22,6 +22,9 @@ def render_table(metrics: OdometryMetrics) -> str:
     lines = [
         f"frames {m.n_frames}, path {m.path_length_m:.1f} m, segments {m.n_segments}, "
         f"alignment {m.alignment}",
+        # an estimate that skips frames: what the metrics left out
+        f"  estimate frames {m.n_estimate_frames} ({m.n_missing_frames} missing), segments "
+        f"skipped {m.n_segments_skipped} (first or last frame missing), RPE pairs {m.n_rpe_pairs}",
         f"  t_rel        {_fmt(m.t_rel_percent):>10} %",
         f"  r_rel        {_fmt(m.r_rel_deg_per_100m):>10} deg/100m"
         f"   ({_fmt(m.r_rel_deg_per_m, 6)} deg/m)",
@@ -49,6 +52,8 @@ def render_table(metrics: OdometryMetrics) -> str:
               default=None, help="Also write the metrics as JSON to this file.")
 def metrics(gt_path: Path, est_path: Path, align: str, json_path: Path | None) -> None:
     """KITTI odometry metric (t_rel, r_rel), ATE and 1-frame RPE of EST against GT."""
+    if json_path is not None:  # never over a pose file; writable, before the evaluation
+        check_output_file(json_path, [gt_path, est_path], what="--json")
     result = evaluate_pose_files(gt_path, est_path, align=align)
     click.echo(f"{est_path} against {gt_path}")
     click.echo(render_table(result))

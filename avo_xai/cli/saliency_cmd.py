@@ -57,13 +57,18 @@ def saliency(seq, frame_range, models, kitti_root, camera, target, baseline, ste
         load_models,
         open_sequence,
     )
+    from avo_xai.cli._output import check_result_out
 
+    if out is not None:  # before anything runs (the built-in data may need rendering first)
+        check_result_out(out, "saliency", kitti_root, models)
     (seq_id,) = parse_seqs(seq)[:1]
     source = resolve_data(kitti_root, [seq_id])
     sequence, frames = open_sequence(source, seq_id, camera, frame_range, target)
+    if out is None:
+        out = Path("runs") / f"saliency-{seq_id}-{frames.start}-{frames.stop}"
+        check_result_out(out, "saliency", kitti_root, models)
     loaded = load_models(split_list(models, "--models"))
     settings = IGSettings(target=target, baseline=baseline, steps=steps, tolerance=tolerance, max_steps=max_steps)
-    out = out or Path("runs") / f"saliency-{seq_id}-{frames.start}-{frames.stop}"
     segmentation = builtin_segmentation(sequence)
     run = run_saliency(loaded, sequence, frames, settings, cache=None if no_cache else AttributionCache(),
                        data_label=source.label)

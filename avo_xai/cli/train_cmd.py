@@ -68,10 +68,13 @@ def train(arch, config_name, kitti_root, train_seqs, camera, epochs, batch_size,
 
     if min_len > max_len:
         raise AvoXaiError(f"--min-len {min_len} exceeds --max-len {max_len}")
-    seqs = parse_seqs(train_seqs)
+    from avo_xai.cli._output import check_output_file, data_inputs
+
+    check_output_file(out, [init, *data_inputs(kitti_root)])  # never over --init or the data; before training
+    seqs = parse_seqs(train_seqs, "--train-seqs")
     config = get_config(config_name)
     if input_size:
-        config = config.with_input_size(parse_size(input_size))
+        config = config.with_input_size(parse_size(input_size, "--input-size"))
     source = resolve_data(kitti_root, seqs)
     extra_roots, label = (), source.label
     if extra_seeds:
@@ -101,7 +104,8 @@ def train(arch, config_name, kitti_root, train_seqs, camera, epochs, batch_size,
     if eval_seqs:
         from avo_xai.evaluation.evaluate import stamp_metrics
 
-        metrics = stamp_metrics(out, resolve_data(kitti_root, parse_seqs(eval_seqs), quiet=True), parse_seqs(eval_seqs))
+        metrics = stamp_metrics(out, resolve_data(kitti_root, parse_seqs(eval_seqs, "--eval-seqs"), quiet=True),
+                               parse_seqs(eval_seqs, "--eval-seqs"))
         for seq, m in metrics.items():
             click.echo(f"  sequence {seq}: t_rel {m['t_rel_percent']}%  r_rel {m['r_rel_deg_per_100m']} deg/100m")
     click.echo(f"wrote {out}")

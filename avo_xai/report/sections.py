@@ -19,16 +19,90 @@ from avo_xai.report.html import (
     png_data_uri,
     table,
 )
-from avo_xai.results import read_manifest
+from avo_xai.errors import AvoXaiError, ResultError
+from avo_xai.results import MANIFEST, read_manifest
 from avo_xai.viz.plots import image_sheet, loss_figure, timeline_figure
 from avo_xai.viz.trajectories import plot_trajectories
 
 KINDS = ("saliency", "loss", "consistency", "evaluate")
 
 
-def _csv(folder: Path, name: str) -> pd.DataFrame | None:
+_RERUN = "rerun the command that wrote the folder"
+
+# the columns each table must have for the report (numbers where a number is computed with)
+_COLUMNS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
+    "completeness.csv": (("model", "completeness"), ("completeness",)),
+    "loss.csv": (("model", "frame", "loss"), ("frame", "loss")),
+    "moving_area.csv": (("frame", "moving_area"), ("frame", "moving_area")),
+    "fluctuation.csv": (("model",), ()),
+    "top.csv": (("model", "frame", "category"), ("frame",)),
+    "summary.csv": (("model",), ()),
+    "category_means.csv": (("model", "category"), ()),
+    "moving_share_summary.csv": (("model", "mean_share", "mean_area", "share_to_area_ratio"),
+                                 ("mean_share", "mean_area", "share_to_area_ratio")),
+}
+
+
+def _csv(folder: Path, name: str, required: bool = True, **read_kwargs) -> pd.DataFrame | None:
+    """A table of a result folder, checked: a missing required table, one that does not parse
+    and one without the columns the report uses raise :class:`ResultError` naming the file."""
     p = folder / name
-    return pd.read_csv(p) if p.is_file() else None
+    if not p.is_file():
+        if required:
+            raise ResultError(f"{p} is missing, so {folder} is an incomplete result; {_RERUN}")
+        return None
+    try:
+        df = pd.read_csv(p, **read_kwargs)
+    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError, ValueError) as err:
+        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise ResultError(f"{p} is not a readable CSV table ({first}); {_RERUN}") from None
+    columns, numeric = _COLUMNS.get(name, ((), ()))
+    missing = [c for c in columns if c not in df.columns]
+    if missing:
+        raise ResultError(f"{p} lacks the column{'s' if len(missing) > 1 else ''} {', '.join(missing)}; {_RERUN}")
+    for c in numeric:
+        if not pd.api.types.is_numeric_dtype(df[c]):
+            raise ResultError(f"{p} has non-numbers in column {c}; {_RERUN}")
+    return df
+
+
+def _json(folder: Path, name: str, kind: type):
+    p = folder / name
+    if not p.is_file():
+        raise ResultError(f"{p} is missing, so {folder} is an incomplete result; {_RERUN}")
+    try:
+        value = json.loads(p.read_text())
+    except (UnicodeDecodeError, ValueError) as err:
+        raise ResultError(f"{p} is not valid JSON ({err}); {_RERUN}") from None
+    if not isinstance(value, kind):
+        raise ResultError(f"{p} holds a JSON {type(value).__name__}, not a {kind.__name__}; {_RERUN}")
+    return value
+
+
+def _parameters(folder: Path, m: dict, *keys: str) -> dict:
+    """The manifest's parameters, with the keys a section needs."""
+    p = m.get("parameters")
+    missing = list(keys) if not isinstance(p, dict) else [k for k in keys if k not in p]
+    if missing:
+        raise ResultError(f"{folder / MANIFEST} lacks the parameter{'s' if len(missing) > 1 else ''} "
+                          f"{', '.join(missing)}; {_RERUN}")
+    return p
+
+
+def _image(path: Path):
+    img = cv2.imread(str(path))
+    if img is None:
+        raise ResultError(f"{path} is not a readable image; {_RERUN}")
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+# what a damaged folder can still raise past the checks above (a value of the wrong type, a
+# category without a colour): reported as one line naming the folder instead of a traceback
+_DAMAGE = (KeyError, IndexError, TypeError, ValueError, AttributeError, cv2.error)
+
+
+def _damaged(folder: Path, err: Exception) -> ResultError:
+    return ResultError(f"{folder} is a damaged result ({type(err).__name__}: {err}); {_RERUN}")
 
 
 def _provenance(manifest: dict) -> Section:
@@ -43,26 +117,44 @@ def _provenance(manifest: dict) -> Section:
 
 # -- figures (also the PNG sheets) ---------------------------------------------------------------
 def figures(folder: str | Path) -> list[tuple[str, object]]:
-    """(name, matplotlib figure) pairs of a result folder."""
+    """(name, matplotlib figure) pairs of a result folder; a damaged folder raises
+    :class:`ResultError` naming the file."""
     folder = Path(folder)
     m = read_manifest(folder, KINDS)
+    try:
+        return _figures(folder, m)
+    except AvoXaiError:
+        raise
+    except _DAMAGE as err:
+        raise _damaged(folder, err) from None
+
+
+def _figures(folder: Path, m: dict) -> list[tuple[str, object]]:
     kind = m["kind"]
     out = []
     if kind == "saliency":
         panels = sorted((folder / "panels").glob("*.png"))
         pick = [panels[0], panels[len(panels) // 2], panels[-1]] if len(panels) >= 3 else panels
-        imgs = [(f"frame {int(p.stem)}", cv2.cvtColor(cv2.imread(str(p)), cv2.COLOR_BGR2RGB)) for p in pick]
+        if not pick:
+            raise ResultError(f"{folder / 'panels'} holds no PNG panels, so {folder} is an incomplete result; "
+                              f"{_RERUN}")
+        imgs = [(f"frame {int(p.stem)}" if p.stem.isdigit() else p.stem, _image(p)) for p in pick]
         out.append(("saliency_panels", image_sheet(imgs)))
     elif kind == "loss":
+        seq = _parameters(folder, m, "seq")["seq"]
         t = _csv(folder, "loss.csv")
-        mv = _csv(folder, "moving_area.csv")
+        mv = _csv(folder, "moving_area.csv", required=False)
         series = mv.set_index("frame")["moving_area"] if mv is not None else None
-        out.append(("loss_trace", loss_figure(t, series, title=f"sequence {m['parameters']['seq']}")))
+        out.append(("loss_trace", loss_figure(t, series, title=f"sequence {seq}")))
     elif kind == "consistency":
+        seq = _parameters(folder, m, "seq")["seq"]
         top = _csv(folder, "top.csv")
-        colors = {k: tuple(v) for k, v in json.loads((folder / "categories.json").read_text()).items()}
-        out.append(("timeline", timeline_figure(top, colors, title=f"top salient category, sequence "
-                                                                  f"{m['parameters']['seq']}")))
+        colors = {k: tuple(v) for k, v in _json(folder, "categories.json", dict).items()}
+        unknown = sorted(set(top["category"].astype(str)) - set(colors))
+        if unknown:
+            raise ResultError(f"{folder / 'top.csv'} names categories that {folder / 'categories.json'} has no "
+                              f"colour for ({', '.join(unknown[:5])}); {_RERUN}")
+        out.append(("timeline", timeline_figure(top, colors, title=f"top salient category, sequence {seq}")))
     elif kind == "evaluate":
         for gt_file in sorted((folder / "gt").glob("*.txt")):
             seq = gt_file.stem
@@ -84,11 +176,16 @@ def sections(folder: str | Path, compact: bool = False) -> list[Section]:
     folder = Path(folder)
     m = read_manifest(folder, KINDS)
     builder = {"saliency": _saliency, "loss": _loss, "consistency": _consistency, "evaluate": _evaluate}[m["kind"]]
-    return builder(folder, m, compact)
+    try:
+        return builder(folder, m, compact)
+    except AvoXaiError:
+        raise
+    except _DAMAGE as err:
+        raise _damaged(folder, err) from None
 
 
 def _moving(folder: Path, origin: str) -> list[Section]:
-    mv = _csv(folder, "moving_share_summary.csv")
+    mv = _csv(folder, "moving_share_summary.csv", required=False)
     if mv is None:
         return []
     return [Section("Moving-object share", text=[
@@ -98,7 +195,7 @@ def _moving(folder: Path, origin: str) -> list[Section]:
 
 
 def _saliency(folder: Path, m: dict, compact: bool) -> list[Section]:
-    p = m["parameters"]
+    p = _parameters(folder, m, "seq", "frames", "target", "baseline", "steps", "clip_percentile", "clip_value")
     comp = _csv(folder, "completeness.csv")
     anim = next(iter(sorted(folder.glob("saliency.*"))), None)
     figs = _figure_sections(folder)
@@ -127,7 +224,7 @@ def _saliency(folder: Path, m: dict, compact: bool) -> list[Section]:
 
 
 def _loss(folder: Path, m: dict, compact: bool) -> list[Section]:
-    p = m["parameters"]
+    p = _parameters(folder, m, "seq", "frames")
     return [
         Section(f"Loss trace: sequence {p['seq']}, frames {p['frames']}", text=[
             "The paper's frame-to-frame loss 1/2 g^T Sigma^-1 g (each checkpoint's training covariance) per "
@@ -141,7 +238,7 @@ def _loss(folder: Path, m: dict, compact: bool) -> list[Section]:
 
 
 def _consistency(folder: Path, m: dict, compact: bool) -> list[Section]:
-    p = m["parameters"]
+    p = _parameters(folder, m, "seq", "frames")
     return [
         Section(f"Salient-category consistency: sequence {p['seq']}, frames {p['frames']}", text=[
             f"For each frame the category with the largest share of attribution mass ({m.get('origin', '')}); "
@@ -157,8 +254,10 @@ def _consistency(folder: Path, m: dict, compact: bool) -> list[Section]:
 
 
 def _evaluate(folder: Path, m: dict, compact: bool) -> list[Section]:
-    t1 = pd.read_csv(folder / "table1.csv", index_col=0)
-    records = json.loads((folder / "metrics.json").read_text())
+    t1 = _csv(folder, "table1.csv", index_col=0)
+    records = _json(folder, "metrics.json", list)
+    if not all(isinstance(r, dict) and "model" in r and "seq" in r for r in records):
+        raise ResultError(f"{folder / 'metrics.json'} is not a list of records with model and seq; {_RERUN}")
     keep = ["model", "seq", "t_rel_percent", "r_rel_deg_per_100m", "r_rel_deg_per_m", "ate_rmse_m",
             "rpe_trans_m", "rpe_rot_deg", "note"]
     notes = [f"{r['model']} on {r['seq']}: {r['note']}" for r in records if r.get("note")]
