@@ -32,6 +32,21 @@ import numpy as np
 import torch
 
 
+def naive_attribution(model, prev, cur, state, target, baseline_prev, baseline_cur, steps: int,
+                      internal_batch: int = 1):
+    """captum used the plain way (weights requiring grad, batch of one step, no layout tuning):
+    the benchmark's reference (run in float64 with a larger batch, its ground truth)."""
+    def forward(p, c_, h, c):
+        xi, _ = model.step(torch.cat([p, c_], dim=1), (h, c))
+        return target(xi)
+
+    from captum.attr import IntegratedGradients
+
+    ig = IntegratedGradients(forward)
+    return ig.attribute((prev, cur), baselines=(baseline_prev, baseline_cur), additional_forward_args=state,
+                        n_steps=steps, internal_batch_size=internal_batch, return_convergence_delta=True)
+
+
 def build(config: str, arch: str, size, device: str):
     from avo_xai.models import CONFIGS, VONet
     from avo_xai.models.checkpoint import Checkpoint
@@ -105,7 +120,6 @@ def flops_per_step(model, size, device: str) -> float:
 
 
 def run_naive(model, prev, cur, state, steps):
-    from avo_xai.attribution.engine import naive_attribution
     from avo_xai.attribution.targets import make_target
 
     (a_prev, a_cur), _ = naive_attribution(model, prev, cur, state, make_target("tz"),
@@ -136,7 +150,6 @@ def method_runner(method: str, model, ckpt, prev, cur, state, steps: int):
         return lambda: run_naive(model, prev, cur, state, steps)
     if method in ("fp64", "matched"):  # naive's layout and order of operations, only frozen and batched;
         # fp64: the same in float64, the reference
-        from avo_xai.attribution.engine import naive_attribution
         from avo_xai.attribution.targets import make_target
 
         if method == "fp64":

@@ -12,7 +12,7 @@ from captum.attr import IntegratedGradients
 
 from avo_xai.attribution.baselines import make_baseline
 from avo_xai.attribution.cache import AttributionCache
-from avo_xai.attribution.context import compute_context
+from avo_xai.inference.recurrent import run_context as compute_context
 from avo_xai.attribution.engine import IGSettings, SequenceIG
 from avo_xai.attribution.result import AttributionResult, FrameAttribution
 from avo_xai.attribution.targets import make_target

@@ -11,7 +11,6 @@ import numpy as np
 import torch
 
 from avo_xai.attribution.cache import AttributionCache
-from avo_xai.attribution.context import compute_context
 from avo_xai.attribution.engine import IGSettings, SequenceIG
 from avo_xai.attribution.result import AttributionResult
 from avo_xai.data.kitti import KittiSequence
@@ -79,7 +78,7 @@ def run_saliency(models: dict[str, tuple[VONet, Checkpoint]], sequence: KittiSeq
         if size not in stacks:
             stacks[size] = FrameStack.load(sequence, range(frames.stop), size, progress)
         engine = SequenceIG(model, ckpt, settings, name=name)
-        context = compute_context(engine.model, stacks[size])
+        context = engine.context(stacks[size])
         results[name] = engine.explain(stacks[size], frames, context=context, T_star=T_star, cache=cache,
                                        progress=progress, data_label=data_label)
         seconds[name] = time.perf_counter() - t0

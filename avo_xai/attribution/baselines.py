@@ -31,3 +31,23 @@ def make_baseline(name: str, frame: torch.Tensor, seed: int = 0) -> torch.Tensor
         g = torch.Generator().manual_seed(int(seed))
         return (torch.rand(frame.shape, generator=g) - 0.5).to(frame)
     raise AvoXaiError(f"unknown baseline {name!r}; choose one of {', '.join(BASELINES)}")
+
+
+def baseline_name(baseline) -> str | None:
+    """The name a baseline goes by in results and cache keys (None: unnamed tensor or callable)."""
+    return baseline if isinstance(baseline, str) else getattr(baseline, "name", None)
+
+
+def resolve_baseline(baseline):
+    """A baseline name (the CLI's), a tensor like the frame, or a callable ``(frame, seed) ->
+    tensor`` (the API's) -> a callable ``(frame, seed) -> tensor``."""
+    if isinstance(baseline, str):
+        if baseline not in BASELINES:
+            raise AvoXaiError(f"unknown baseline {baseline!r}; choose one of {', '.join(BASELINES)}")
+        return lambda frame, seed: make_baseline(baseline, frame, seed=seed)
+    if isinstance(baseline, torch.Tensor):
+        return lambda frame, seed: baseline.to(frame).expand_as(frame)
+    if callable(baseline):
+        return baseline
+    raise AvoXaiError(f"a baseline is a name ({', '.join(BASELINES)}), a tensor or a callable, "
+                      f"not {type(baseline).__name__}")

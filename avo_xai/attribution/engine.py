@@ -1,12 +1,15 @@
 """Integrated gradients for recurrent VO networks, on captum.
 
 captum integrates; this module supplies the explained function (pair (t-1, t) -> target(xi_t)
-with the LSTM state before t held fixed), its inputs (both frames, attributed separately),
+with the recurrent state before t held fixed), its inputs (both frames, attributed separately),
 baselines and targets. The state travels batch-first through captum's step expansion.
-Speed comes from a frozen copy of the network laid out for input gradients (``_frozen``: BatchNorm
-folded, channels_last, the path integrated after the affine first convolution, LSTM cells without
-weight gradients), a memory-bounded internal batch of a few steps, and freed memory kept in the
-process while it runs (``_heap``: no page faults on every step's activations).
+
+Any :class:`~avo_xai.models.protocol.VOModel` is explained through the generic path
+(``_generic``). The project's own networks take a faster one with the same results: a frozen
+copy laid out for input gradients (``_frozen``: BatchNorm folded, channels_last, the path
+integrated after the affine first convolution, LSTM cells without weight gradients). Both use
+a memory-bounded internal batch of IG steps, and freed memory stays in the process while they
+run (``_heap``: no page faults on every step's activations).
 """
 
 from __future__ import annotations
@@ -22,14 +25,15 @@ from captum.attr import IntegratedGradients
 
 from avo_xai._progress import tqdm
 from avo_xai.attribution._frozen import FrozenStep
+from avo_xai.attribution._generic import GenericStep
 from avo_xai.attribution._heap import retained_heap
-from avo_xai.attribution.baselines import make_baseline
-from avo_xai.attribution.context import RecurrentContext, compute_context
+from avo_xai.attribution.baselines import baseline_name, resolve_baseline
 from avo_xai.attribution.result import AttributionResult, FrameAttribution
-from avo_xai.attribution.targets import make_target
+from avo_xai.attribution.targets import resolve_target, target_name
 from avo_xai.errors import AvoXaiError, NumericalError
 from avo_xai.inference.frames import FrameStack
-from avo_xai.models.checkpoint import Checkpoint
+from avo_xai.inference.recurrent import RecurrentContext, run_context
+from avo_xai.models.protocol import VOModel
 from avo_xai.models.vonet import VONet
 
 MEMORY_BUDGET_BYTES = 1.25 * 2**30  # activations of one internal batch
@@ -41,8 +45,15 @@ CPU_MAX_BATCH = 5
 
 @dataclass(frozen=True)
 class IGSettings:
-    target: str = "trans_norm"
-    baseline: str = "black"
+    """What IG explains and how. ``target``: a name (:data:`~avo_xai.attribution.targets.TARGETS`)
+    or a callable ``(xi (B, 6), T_star) -> (B,)``; ``baseline``: a name
+    (:data:`~avo_xai.attribution.baselines.BASELINES`), a tensor like the frame (network input
+    space of the project's models: RGB in [0, 1] minus 0.5) or a callable ``(frame, seed) ->
+    tensor``. Callables are named by their ``name`` attribute in results and cache keys; one
+    without a name is never cached."""
+
+    target: str | Callable = "trans_norm"
+    baseline: str | Callable | torch.Tensor = "black"
     steps: int = 50
     internal_batch: int | None = None  # None: as many steps as fit the memory budget
     tolerance: float | None = None  # raise steps (doubling) until completeness <= tolerance
@@ -53,13 +64,23 @@ class IGSettings:
     seed: int = 0
 
     def to_dict(self) -> dict:
-        return {k: getattr(self, k) for k in self.__dataclass_fields__}
+        out = {k: getattr(self, k) for k in self.__dataclass_fields__}
+        out["target"], out["baseline"] = self.target_name, self.baseline_name
+        return out
+
+    @property
+    def target_name(self) -> str | None:
+        return target_name(self.target)
+
+    @property
+    def baseline_name(self) -> str | None:
+        return baseline_name(self.baseline)
 
 
-def activation_bytes_per_sample(step: FrozenStep, size: tuple[int, int]) -> int:
+def activation_bytes_per_sample(step: FrozenStep, size: tuple[int, int], device=None) -> int:
     """Rough bytes kept for backward per IG step: outputs of every layer after the stem, x2."""
     with torch.no_grad():
-        z = step.stem_output(torch.zeros(1, 6, *size))
+        z = step.stem_output(torch.zeros(1, 6, *size, device=device))
         total = z.numel()
         x = z.permute(0, 3, 1, 2)
         for conv in step.convs:
@@ -74,66 +95,135 @@ def _divisor_at_most(n: int, k: int) -> int:
     return max(d for d in range(1, k + 1) if n % d == 0)
 
 
-class SequenceIG:
-    """Integrated gradients of one model over frames of one sequence."""
+def memory_budget(device: torch.device) -> float:
+    """Bytes one internal batch of IG steps may hold: a fixed share of the CPU's memory, or
+    half of what the GPU has free."""
+    if device.type == "cuda":
+        free, _total = torch.cuda.mem_get_info(device)
+        return 0.5 * free
+    return MEMORY_BUDGET_BYTES
 
-    def __init__(self, model: VONet, checkpoint: Checkpoint, settings: IGSettings = IGSettings(),
+
+def _device_of(model) -> torch.device:
+    try:
+        return next(model.parameters()).device
+    except (AttributeError, StopIteration):
+        return torch.device("cpu")
+
+
+class SequenceIG:
+    """Integrated gradients of one model over frames of one sequence.
+
+    ``model`` is any :class:`~avo_xai.models.protocol.VOModel` on any device; ``checkpoint`` is
+    what results record of it (a :class:`~avo_xai.models.checkpoint.Checkpoint` or a
+    :class:`~avo_xai.models.protocol.ModelCard`: sha256, architecture, input size, target
+    covariance). A :class:`VONet` takes the frozen fast path; every other model the generic one.
+    """
+
+    def __init__(self, model: VOModel, checkpoint, settings: IGSettings = IGSettings(),
                  name: str | None = None) -> None:
         self.model = model.eval()
         self.ckpt = checkpoint
         self.settings = settings
         self.name = name or checkpoint.arch
-        self.step = FrozenStep(self.model)
-        self.target = make_target(settings.target, checkpoint.target_cov)
-        self._features: Callable = self.step.features_from_stem
-        if settings.compile:
-            self._features = torch.compile(self.step.features_from_stem, dynamic=False)
-        self.compiled = settings.compile
-        per_sample = activation_bytes_per_sample(self.step, checkpoint.input_size)
-        self.auto_batch = max(1, int(MEMORY_BUDGET_BYTES // max(per_sample, 1)))
-        if next(self.model.parameters()).device.type == "cpu":
+        self.device = _device_of(self.model)
+        self.target = resolve_target(settings.target, checkpoint.target_cov)
+        self.baseline = resolve_baseline(settings.baseline)
+        self.fast = isinstance(model, VONet)
+        self.compiled = False
+        budget = memory_budget(self.device)
+        if self.fast:
+            self.step = FrozenStep(self.model)
+            self._features: Callable = self.step.features_from_stem
+            if settings.compile:
+                self._features = torch.compile(self.step.features_from_stem, dynamic=False)
+                self.compiled = True
+            per_sample = activation_bytes_per_sample(self.step, tuple(checkpoint.input_size), self.device)
+            # the path is integrated in the output space of the affine first convolution (the same
+            # straight line as in input space); captum returns the integrated gradient there, and
+            # attribute_frame pulls it back to the pixels and multiplies by (input - baseline)
+            self._ig = IntegratedGradients(self._forward, multiply_by_inputs=False)
+        else:
+            self.generic = GenericStep(self.model, self.target)
+            h, w = model.input_size
+            probe = torch.zeros(1, 3, h, w, device=self.device)
+            per_sample = self.generic.bytes_per_step(probe, probe, model.initial_state(1, probe))
+        self.auto_batch = max(1, int(budget // max(per_sample, 1)))
+        if self.device.type == "cpu":
             self.auto_batch = min(self.auto_batch, CPU_MAX_BATCH)
-        # the path is integrated in the output space of the affine first convolution (the same
-        # straight line as in input space); captum returns the integrated gradient there, and
-        # attribute_frame pulls it back to the pixels and multiplies by (input - baseline)
-        self._ig = IntegratedGradients(self._forward, multiply_by_inputs=False)
 
+    # -- the frozen path (VONet) -----------------------------------------------------------------
     def _forward(self, z, h, c, T_star, features: Callable | None = None):
         out = self.step.lstm_step((features or self._features)(z), h, c)  # checks the state layout
         return self.target(self.step.decode(out), T_star)
-
-    def explained_function(self, prev, cur, state, T_star=None) -> torch.Tensor:
-        """F(x) for one frame (what IG integrates), for checks and notebooks."""
-        return self._value(self.step.stem_output(torch.cat([prev, cur], dim=1)), state, T_star)
 
     def _value(self, z, state, T_star) -> torch.Tensor:
         # eager: a compiled encoder would recompile for this batch size
         with torch.no_grad():
             return self._forward(z, state[0], state[1], T_star, features=self.step.features_from_stem)
 
-    def attribute_frame(self, prev: torch.Tensor, cur: torch.Tensor, state, frame: int,
-                        T_star: torch.Tensor | None = None, steps: int | None = None) -> FrameAttribution:
-        """IG of one frame: inputs (1, 3, H, W) each, state (h, c) batch-first."""
-        with retained_heap():  # no page faults on every step's activations
-            return self._attribute_frame(prev, cur, state, frame, T_star, steps)
+    # -- both paths ------------------------------------------------------------------------------
+    def _inputs(self, stack: FrameStack, t: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Frames t-1 and t, (1, 3, H, W) each, in the space attributions are taken in: the
+        network input for the frozen path, RGB in [0, 1] for the generic one."""
+        if self.fast:
+            pair = stack.pairs(t, t + 1).to(self.device)
+            return pair[:, :3].contiguous(), pair[:, 3:].contiguous()
+        images = stack.images(t - 1, t + 1).to(self.device)
+        return images[0:1], images[1:2]
 
-    def _attribute_frame(self, prev, cur, state, frame, T_star, steps) -> FrameAttribution:
+    def _baselines(self, prev, cur, frame: int) -> tuple[torch.Tensor, torch.Tensor]:
+        seed = self.settings.seed * 1000003 + 2 * frame
+        if self.fast:
+            return self.baseline(prev, seed), self.baseline(cur, seed + 1)
+        # baselines are defined in the FlowNet input space (RGB minus 0.5); the generic path
+        # attributes w.r.t. RGB in [0, 1]
+        return self.baseline(prev - 0.5, seed) + 0.5, self.baseline(cur - 0.5, seed + 1) + 0.5
+
+    def explained_function(self, prev, cur, state, T_star=None, reference=None) -> torch.Tensor:
+        """F(x) for one frame (what IG integrates), for checks and notebooks; ``prev`` and
+        ``cur`` as :meth:`attribute_frame` takes them."""
+        if self.fast:
+            return self._value(self.step.stem_output(torch.cat([prev, cur], dim=1)), state, T_star)
+        return torch.tensor(self.generic.value(prev, cur, state, reference, T_star))
+
+    def attribute_frame(self, prev: torch.Tensor, cur: torch.Tensor, state, frame: int,
+                        T_star: torch.Tensor | None = None, steps: int | None = None,
+                        reference: torch.Tensor | None = None) -> FrameAttribution:
+        """IG of one frame: inputs (1, 3, H, W) each (network input for the project's models,
+        RGB in [0, 1] for others), the state before the step batch-first."""
+        with retained_heap():  # no page faults on every step's activations
+            return self._attribute_frame(prev, cur, state, frame, T_star, steps, reference)
+
+    def _integrate(self, prev, cur, bp, bc, state, reference, T_star, steps, batch, z=None):
+        if self.fast:
+            z_x, z_b, pair, base = z
+            grad_z = self._ig.attribute(z_x, baselines=z_b, additional_forward_args=(state[0], state[1], T_star),
+                                        n_steps=steps, method="gausslegendre", internal_batch_size=batch)
+            return ((pair - base) * self.step.stem_input_gradient(grad_z, pair.shape))[0]
+        a_prev, a_cur = self.generic.attribute(prev, cur, bp, bc, state, reference, T_star, steps, batch)
+        return torch.cat([a_prev, a_cur], dim=1)[0]
+
+    def _attribute_frame(self, prev, cur, state, frame, T_star, steps, reference) -> FrameAttribution:
         s = self.settings
         steps = steps or s.steps
         t0 = time.perf_counter()
-        bp = make_baseline(s.baseline, prev, seed=s.seed * 1000003 + 2 * frame)
-        bc = make_baseline(s.baseline, cur, seed=s.seed * 1000003 + 2 * frame + 1)
-        pair, base = torch.cat([prev, cur], dim=1), torch.cat([bp, bc], dim=1)
-        z_x, z_b = self.step.stem_output(pair), self.step.stem_output(base)
-        f_x, f_b = float(self._value(z_x, state, T_star)), float(self._value(z_b, state, T_star))
+        bp, bc = self._baselines(prev, cur, frame)
+        if self.fast:
+            pair, base = torch.cat([prev, cur], dim=1), torch.cat([bp, bc], dim=1)
+            z_x, z_b = self.step.stem_output(pair), self.step.stem_output(base)
+            f_x, f_b = float(self._value(z_x, state, T_star)), float(self._value(z_b, state, T_star))
+            z = (z_x, z_b, pair, base)
+        else:
+            f_x = self.generic.value(prev, cur, state, reference, T_star)
+            f_b = self.generic.value(bp, bc, state, reference, T_star)
+            z = None
         batch = _divisor_at_most(steps, s.internal_batch or self.auto_batch)
         while True:
-            grad_z = self._ig.attribute(z_x, baselines=z_b, additional_forward_args=(state[0], state[1], T_star),
-                                        n_steps=steps, method="gausslegendre", internal_batch_size=batch)
-            attr = ((pair - base) * self.step.stem_input_gradient(grad_z, pair.shape))[0]
+            attr = self._integrate(prev, cur, bp, bc, state, reference, T_star, steps, batch, z).detach().cpu()
             delta = float(attr.double().sum()) - (f_x - f_b)
-            result = FrameAttribution(frame=frame, prev=attr[:3].detach().numpy().astype(np.float32),
-                                      cur=attr[3:].detach().numpy().astype(np.float32), f_input=f_x,
+            result = FrameAttribution(frame=frame, prev=attr[:3].numpy().astype(np.float32),
+                                      cur=attr[3:].numpy().astype(np.float32), f_input=f_x,
                                       f_baseline=f_b, delta=delta, steps=steps)
             if not (np.isfinite(result.prev).all() and np.isfinite(result.cur).all()):
                 raise NumericalError(f"{self.name}: attribution of frame {frame} holds NaN; try another "
@@ -145,6 +235,10 @@ class SequenceIG:
         result.seconds = time.perf_counter() - t0
         return result
 
+    def context(self, stack: FrameStack) -> RecurrentContext:
+        """The recurrent context of ``stack`` for this model (one forward pass)."""
+        return run_context(self.model, stack)
+
     def explain(self, stack: FrameStack, frames: range, context: RecurrentContext | None = None,
                 T_star: dict[int, torch.Tensor] | None = None, cache=None,
                 progress: bool = True, data_label: str = "") -> AttributionResult:
@@ -155,27 +249,28 @@ class SequenceIG:
         if stack.frames.start != 0 or stack.frames.step != 1 or stack.frames.stop < frames.stop:
             raise AvoXaiError("the frame stack must hold consecutive frames from frame 0 through the range "
                               "(recurrent context); load it with range(0, END)")
-        if s.target == "loss" and T_star is None:
+        if s.target_name == "loss" and T_star is None:
             raise AvoXaiError(f"target 'loss' needs ground truth, and sequence {stack.sequence.seq} has none; "
                               "choose another --target")
         t0 = time.perf_counter()
-        context = context or compute_context(self.model, stack)
+        context = context or self.context(stack)
         result = AttributionResult(model=self.name, arch=self.ckpt.arch, checkpoint_sha256=self.ckpt.sha256 or "",
-                                   seq=stack.sequence.seq, target=s.target, baseline=s.baseline, steps=s.steps,
+                                   seq=stack.sequence.seq, target=s.target_name or "custom",
+                                   baseline=s.baseline_name or "custom", steps=s.steps,
                                    input_size=tuple(self.ckpt.input_size), context_seconds=context.seconds,
                                    data=data_label)
         with retained_heap():  # across frames too: each frame's first steps would fault again
             for t in tqdm(frames, desc=f"IG {self.name} seq {stack.sequence.seq}", unit="frame",
                           disable=not progress, leave=False):
-                t_star = None if T_star is None else T_star[t]
+                t_star = None if T_star is None else T_star[t].to(self.device)
                 # the cache key covers the frames 0..t of the stack (pair and recurrent state)
                 # and the target's ground truth, so changed input never hits
                 fa = cache.get(self, stack, t, t_star) if cache is not None else None
                 if fa is None:
-                    pair = stack.pairs(t, t + 1)
-                    prev = pair[:, :3].contiguous()
-                    cur = pair[:, 3:].contiguous()
-                    fa = self.attribute_frame(prev, cur, context.state_before(t), t, t_star)
+                    prev, cur = self._inputs(stack, t)
+                    reference = context.reference_before(t)
+                    fa = self.attribute_frame(prev, cur, _to_device(context.state_before(t), self.device), t, t_star,
+                                              reference=None if reference is None else reference.to(self.device))
                     if cache is not None:
                         cache.put(self, stack, fa, t_star)
                 result.frames.append(fa)
@@ -184,6 +279,12 @@ class SequenceIG:
         if message:
             warnings.warn(message, stacklevel=2)
         return result
+
+
+def _to_device(state, device):
+    from avo_xai.models.protocol import rebuild_state, state_tensors
+
+    return rebuild_state(state, tuple(t.to(device) for t in state_tensors(state)))
 
 
 def completeness_warning(name: str, frames: list[FrameAttribution], warn_above: float) -> str | None:
@@ -202,18 +303,3 @@ def completeness_warning(name: str, frames: list[FrameAttribution], warn_above: 
             f"of {typical:.2g}), so the relative error is ill-conditioned;" if abs(gap) < 0.1 * typical else "")
     return (f"{name}: IG completeness above {warn_above:.0%} on {len(bad)} of {len(frames)} frames (worst "
             f"{worst.completeness:.1%} at frame {worst.frame});{flat} raise --steps or pass --tolerance")
-
-
-def naive_attribution(model: VONet, prev, cur, state, target, baseline_prev, baseline_cur, steps: int,
-                      internal_batch: int = 1):
-    """captum used the plain way (weights requiring grad, batch of one step, no layout tuning):
-    the benchmark's reference (run in float64 with a larger batch, its ground truth)."""
-    def forward(p, c_, h, c):
-        xi, _ = model.step(torch.cat([p, c_], dim=1), (h, c))
-        return target(xi)
-
-    ig = IntegratedGradients(forward)
-    return ig.attribute((prev, cur), baselines=(baseline_prev, baseline_cur), additional_forward_args=state,
-                        n_steps=steps, internal_batch_size=internal_batch, return_convergence_delta=True)
-
-

@@ -69,3 +69,17 @@ def make_target(name: str, target_cov: np.ndarray | None = None):
             raise AvoXaiError("the loss target needs the checkpoint's target covariance")
         return FrameLoss(target_cov)
     raise AvoXaiError(f"unknown target {name!r}; choose one of {', '.join(TARGETS)}")
+
+
+def target_name(target) -> str | None:
+    """The name a target goes by in results and cache keys (None: an unnamed callable)."""
+    return target if isinstance(target, str) else getattr(target, "name", None)
+
+
+def resolve_target(target, target_cov: np.ndarray | None = None):
+    """A target name (the CLI's) or a callable ``(xi (B, 6), T_star) -> (B,)`` (the API's)."""
+    if isinstance(target, str):
+        return make_target(target, target_cov)
+    if not callable(target):
+        raise AvoXaiError(f"a target is a name ({', '.join(TARGETS)}) or a callable, not {type(target).__name__}")
+    return target

@@ -1,8 +1,10 @@
 """Run a VO model over a frame range: per-pair xi and the integrated trajectory.
 
-Two backends compute the same thing: ``torch`` (encoder batched, then the LSTM) and
-``onnxruntime`` (the exported step graph, one pair at a time), which is the faster of the two on
-CPUs for forward-only work.
+Any :class:`~avo_xai.models.protocol.VOModel` runs on ``torch`` (the context pass of
+:mod:`avo_xai.inference.recurrent`); the project's own networks also on ``onnxruntime`` (the
+exported step graph, one pair at a time), which is the faster of the two on CPUs for
+forward-only work. A model with its own pose composition (``trajectory``, as DeepVO-pytorch's
+test script composes its windows) gives its trajectory that way; every other one integrates xi.
 """
 
 from __future__ import annotations
@@ -18,6 +20,8 @@ from avo_xai._progress import tqdm
 from avo_xai.errors import AvoXaiError, NumericalError
 from avo_xai.geometry import integrate_xi
 from avo_xai.inference.frames import FrameStack
+from avo_xai.inference.recurrent import run_context
+from avo_xai.models.protocol import VOModel
 from avo_xai.models.vonet import VONet
 
 BACKENDS = ("torch", "onnxruntime")
@@ -35,16 +39,10 @@ class SequencePrediction:
     seconds: float
 
 
-def _torch_xi(model: VONet, stack: FrameStack, batch: int, progress: bool) -> np.ndarray:
-    n = len(stack.frames)
-    feats = []
-    with torch.no_grad():
-        for a in tqdm(range(1, n, batch), desc=f"{model.arch} {stack.sequence.seq}", unit="batch",
-                      disable=not progress, leave=False):
-            feats.append(model.features(stack.pairs(a, min(a + batch, n))))
-        f = torch.cat(feats)[None]
-        out, _ = model._lstm(f, None)
-        return model.decode(out)[0].double().numpy()
+def _torch_xi(model: VOModel, stack: FrameStack, batch: int, progress: bool) -> tuple[np.ndarray, np.ndarray]:
+    """xi and the native outputs of every pair (one context pass, no per-frame states kept)."""
+    ctx = run_context(model, stack, batch=batch, progress=progress, keep_states=False)
+    return ctx.xi.detach().cpu().double().numpy(), ctx.native.detach().cpu().double().numpy()
 
 
 def _onnx_xi(session, model: VONet, stack: FrameStack, progress: bool) -> np.ndarray:
@@ -57,7 +55,7 @@ def _onnx_xi(session, model: VONet, stack: FrameStack, progress: bool) -> np.nda
     return np.asarray(xis, dtype=np.float64)
 
 
-def predict_sequence(model: VONet, stack: FrameStack, backend: str = "torch",
+def predict_sequence(model: VOModel, stack: FrameStack, backend: str = "torch",
                      onnx_path: str | Path | None = None, start_pose: np.ndarray | None = None,
                      batch: int = 16, progress: bool = True) -> SequencePrediction:
     """Run ``model`` over the frames of ``stack`` (the LSTM starts from a zero state)."""
@@ -68,8 +66,11 @@ def predict_sequence(model: VONet, stack: FrameStack, backend: str = "torch",
                           "give no pair; a range needs at least two frames")
     t0 = time.perf_counter()
     model.eval()
+    natives = None
     if backend == "torch":
-        xi = _torch_xi(model, stack, batch, progress)
+        xi, natives = _torch_xi(model, stack, batch, progress)
+    elif not isinstance(model, VONet):
+        raise AvoXaiError("the onnxruntime backend runs avo-xai's own networks only; use --backend torch")
     else:
         from avo_xai.models.onnx_export import onnx_session
 
@@ -78,9 +79,12 @@ def predict_sequence(model: VONet, stack: FrameStack, backend: str = "torch",
         xi = _onnx_xi(onnx_session(onnx_path), model, stack, progress)
     if not np.all(np.isfinite(xi)):
         bad = int(np.argmax(~np.isfinite(xi).all(axis=1)))
-        raise NumericalError(f"{model.arch} produced NaN at frame {stack.frames[bad + 1]} of sequence "
+        raise NumericalError(f"{getattr(model, 'arch', 'the model')} produced NaN at frame {stack.frames[bad + 1]} of sequence "
                              f"{stack.sequence.seq}; check the checkpoint and the input images")
     start = np.eye(4) if start_pose is None else np.asarray(start_pose, float)
-    poses = integrate_xi(xi, start=start)
+    own = getattr(model, "trajectory", None)
+    poses = own(xi, natives, start) if own is not None and natives is not None else None
+    if poses is None:
+        poses = integrate_xi(xi, start=start)
     return SequencePrediction(seq=stack.sequence.seq, frames=stack.frames, xi=xi, poses=poses,
                               backend=backend, seconds=time.perf_counter() - t0)

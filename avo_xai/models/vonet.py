@@ -12,6 +12,7 @@ from torch import nn
 from avo_xai.models.attention import SelfAttention
 from avo_xai.models.config import ARCHITECTURES, ModelConfig
 from avo_xai.models.encoder import FlowNetSEncoder
+from avo_xai.models.protocol import ContextSpec, default_preprocess
 
 #: (h, c), each (B, layers, hidden). Batch-first, unlike nn.LSTM's (layers, B, hidden), so that
 #: tools that split or repeat inputs along dim 0 (captum's step expansion) keep it intact.
@@ -33,7 +34,12 @@ class SequenceOutput:
 
 
 class VONet(nn.Module):
-    """A recurrent VO network over stacked frame pairs (6 x H x W, RGB in [0, 1] minus 0.5)."""
+    """A recurrent VO network over stacked frame pairs (6 x H x W, RGB in [0, 1] minus 0.5).
+
+    Implements :class:`avo_xai.models.protocol.VOModel`: its context is the whole sequence from
+    the start, its output is xi already."""
+
+    context = ContextSpec("sequence")
 
     def __init__(self, arch: str, config: ModelConfig) -> None:
         super().__init__()
@@ -85,6 +91,21 @@ class VONet(nn.Module):
             out, (h, c) = self.lstm(x, hc)
         return out, (h.transpose(0, 1), c.transpose(0, 1))
 
+    # -- the model protocol ----------------------------------------------------------------------
+    @property
+    def input_size(self) -> tuple[int, int]:
+        return tuple(self.config.input_size)
+
+    def preprocess(self, images: torch.Tensor) -> torch.Tensor:
+        """RGB in [0, 1] -> network input (minus 0.5, the FlowNet convention)."""
+        return default_preprocess(images)
+
+    def initial_state(self, batch: int, like: torch.Tensor) -> LSTMState:
+        return self.zero_state(batch, like)
+
+    def to_xi(self, native: torch.Tensor, reference: torch.Tensor | None = None) -> torch.Tensor:
+        return native
+
     # -- public API ----------------------------------------------------------------------------
     def step(self, pair: torch.Tensor, state: LSTMState | None = None) -> tuple[torch.Tensor, LSTMState]:
         """One recurrent step: (B, 6, H, W) and the state before it -> xi (B, 6), new state."""
@@ -108,9 +129,15 @@ class VONet(nn.Module):
         out, final = self._lstm(f, state)
         return self.decode(out), final
 
-    def run_features(self, features: torch.Tensor, state: LSTMState | None = None) -> SequenceOutput:
-        """LSTM and head over (B, T, C) features, step by step, keeping the state before each."""
+    def run_features(self, features: torch.Tensor, state: LSTMState | None = None,
+                     keep_states: bool = True) -> SequenceOutput:
+        """LSTM and head over (B, T, C) features, step by step, keeping the state before each;
+        ``keep_states=False``: one LSTM call, xi and the final state only (h and c are empty)."""
         b, t = features.shape[:2]
+        if not keep_states:
+            out, final = self._lstm(features, state)
+            empty = features.new_zeros(b, 0, self.config.lstm_layers, self.config.lstm_hidden)
+            return SequenceOutput(xi=self.decode(out), h=empty, c=empty, final=final)
         state = state if state is not None else self.zero_state(b, features)
         hs, cs, xis = [], [], []
         for k in range(t):
