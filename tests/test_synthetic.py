@@ -188,8 +188,6 @@ def test_same_spec_gives_byte_identical_files_whatever_the_worker_count(tmp_path
     files = sorted(p.relative_to(tmp_path / "a") for p in (tmp_path / "a").rglob("*") if p.is_file())
     assert len(files) == 3 * 8 + 4  # images, semantics, masks + calib, times, info, poses
     for rel in files:
-        if rel.name == "synthetic.json":
-            continue  # holds the generation time
         assert filecmp.cmp(tmp_path / "a" / rel, tmp_path / "b" / rel, shallow=False), rel
     other = SequenceSpec(seq="03", n_frames=8, height=64, width=208, seed=6)
     write_sequence(other, tmp_path / "c", workers=1, progress=False)

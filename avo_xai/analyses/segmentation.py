@@ -9,7 +9,8 @@ import cv2
 import numpy as np
 
 from avo_xai.data.labels import LabelSet
-from avo_xai.data.masks import MaskFolder
+from avo_xai.data.frames import load_label_image
+from avo_xai.data.masks import MaskFolder, same_aspect
 from avo_xai.errors import DataError
 
 #: Cityscapes categories whose classes can move (car, truck, bus, ..., person, rider)
@@ -17,57 +18,88 @@ MOVABLE_CATEGORIES = ("vehicle", "human")
 
 
 class SegmentationSource:
-    """Label masks per frame, resized with nearest neighbour to the size asked for."""
+    """Label masks per frame, resized with nearest neighbour to the size asked for.
+
+    Masks must have the frames' aspect ratio (any size: they are scaled to the attribution
+    size, as the frames are); masks of another aspect ratio would be stretched, and are refused
+    unless ``resize_masks`` is set."""
 
     def __init__(self, masks: MaskFolder, origin: str, frame_size: tuple[int, int],
-                 dynamic_folder: Path | None = None) -> None:
+                 dynamic_folder: Path | None = None, resize_masks: bool = False) -> None:
         self.masks = masks
         self.origin = origin
         self.frame_size = tuple(frame_size)
         self.dynamic_folder = dynamic_folder
+        self.resize_masks = resize_masks
         self.notes: list[str] = []
         self._cache: dict[tuple[int, tuple[int, int]], np.ndarray] = {}
 
     @classmethod
     def for_sequence(cls, sequence, seg_masks: str | Path | None = None, class_map: str | Path | None = None,
-                     encoding: str = "auto") -> SegmentationSource:
-        """The user's masks when given, else the sequence's own (built-in data)."""
+                     encoding: str = "auto", resize_masks: bool = False) -> SegmentationSource:
+        """The user's masks when given, else the sequence's own (built-in data).
+
+        ``resize_masks``: accept masks of another aspect ratio than the frames and stretch them
+        (nearest neighbour); without it they raise :class:`DataError`."""
         aux = sequence.aux_folders()
         if seg_masks is None:
             if "semantic" not in aux:
                 raise DataError(f"sequence {sequence.seq} at {sequence.seq_dir} has no semantic masks; give "
                                 "--seg-masks DIR (one label PNG per frame)")
             return cls(MaskFolder(aux["semantic"], LabelSet.cityscapes_ids(), "ids"),
-                       "built-in semantic masks (Cityscapes label ids)", sequence.image_size, aux.get("dynamic"))
+                       "built-in semantic masks (Cityscapes label ids)", sequence.image_size, aux.get("dynamic"),
+                       resize_masks=resize_masks)
         labels = LabelSet.from_class_map(class_map) if class_map else None
-        return cls(MaskFolder(seg_masks, labels, encoding), f"masks in {seg_masks}", sequence.image_size)
+        return cls(MaskFolder(seg_masks, labels, encoding), f"masks in {seg_masks}", sequence.image_size,
+                   resize_masks=resize_masks)
 
     @property
     def label_set(self) -> LabelSet:
         return self.masks.label_set
 
     def require(self, frames) -> None:
+        """Check that every frame has a mask and decode the first one, so that unknown labels, a
+        wrong encoding or another aspect ratio fail before any attribution is computed."""
+        frames = list(frames)
         self.masks.require(frames)
+        if frames:
+            self.labels(frames[0], self.frame_size)
 
     def labels(self, frame: int, size: tuple[int, int]) -> np.ndarray:
         key = (frame, tuple(size))
         if key not in self._cache:
             mask = self.masks.load(frame, size)
-            if mask.source_size != self.frame_size and not any("resized" in n for n in self.notes):
-                self.notes.append(f"masks are {mask.source_size[0]}x{mask.source_size[1]} but the frames "
-                                  f"{self.frame_size[0]}x{self.frame_size[1]}: resized with nearest neighbour")
+            if mask.source_size != self.frame_size:
+                self._check_shape(mask.path, mask.source_size)
             self._cache[key] = mask.values
         return self._cache[key]
+
+    def _check_shape(self, path: Path, source: tuple[int, int]) -> None:
+        """Refuse (or, with ``resize_masks``, note) a mask of another aspect ratio; note one of
+        another size but the frames' aspect ratio."""
+        (h, w), (h0, w0) = source, self.frame_size
+        if same_aspect(source, self.frame_size):
+            note = f"masks are {h}x{w} but the frames {h0}x{w0}: resized with nearest neighbour"
+        elif self.resize_masks:
+            note = (f"masks are {h}x{w} but the frames {h0}x{w0}, another aspect ratio: stretched with "
+                    "nearest neighbour (--resize-masks)")
+        else:
+            raise DataError(f"mask {path} is {w}x{h} pixels but the frames are {w0}x{h0}, another aspect "
+                            "ratio; give masks of the frames' shape, or pass --resize-masks "
+                            "(resize_masks=True) to stretch them")
+        if not any("nearest neighbour" in n for n in self.notes):  # said once a run
+            self.notes.append(note)
 
     def moving(self, frame: int, size: tuple[int, int]) -> np.ndarray:
         """Bool mask of moving (built-in ground truth) or movable (vehicle/person) pixels."""
         if self.dynamic_folder is None:
             return np.isin(self.labels(frame, size), self.movable_values())
         path = self.dynamic_folder / f"{frame:06d}.png"
-        m = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-        if m is None:
+        try:  # the checked reader: a damaged PNG is refused without libpng's line on stderr
+            m = load_label_image(path)
+        except DataError:
             raise DataError(f"moving-object mask {path} is missing or unreadable; regenerate the built-in "
-                            "data (delete its cache folder)")
+                            "data (delete its cache folder)") from None
         h, w = size
         return cv2.resize((m > 0).astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST_EXACT) > 0
 

@@ -28,6 +28,11 @@ def open_sequence(source, seq: str, camera: str | None, frame_range: str | None,
         if len(frames) < 2:
             raise AvoXaiError(f"frames {frame_range}: frame 0 has no previous frame; start at 1 or later")
         frames = range(1, frames.stop)
+        if frame_range is not None:  # the user asked for frame 0: say what runs instead
+            import click
+
+            click.echo(f"avo-xai: note: --frames {frame_range.strip()}: frame 0 has no previous frame; "
+                       f"running frames {frames.start}:{frames.stop}", err=True)
     if target == "loss" and not sequence.has_ground_truth:
         raise AvoXaiError(f"--target loss needs ground truth: {sequence.ground_truth_note}; choose another target")
     return sequence, frames

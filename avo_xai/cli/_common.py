@@ -42,16 +42,19 @@ def split_list(text: str, what: str) -> list[str]:
     return items
 
 
-def parse_seqs(text: str) -> list[str]:
-    from avo_xai.data.kitti import normalise_sequence_id
-
-    out = []
-    for part in split_list(text, "--seq"):
-        if "-" in part:
-            a, b = part.split("-", 1)
-            out += [normalise_sequence_id(k) for k in range(int(a), int(b) + 1)]
-        else:
-            out.append(normalise_sequence_id(part))
+def parse_seqs(text: str, option: str = "--seq") -> list[str]:
+    """``"07"``, ``"03,05,07"`` or ``"03-07"`` (inclusive, upwards) -> two-digit sequence ids;
+    anything else is a one-line error naming ``option`` and the part at fault."""
+    out: list[str] = []
+    for part in split_list(text, option):
+        ends = [e.strip() for e in part.split("-")]
+        if not all(e.isdigit() for e in ends) or len(ends) > 2:
+            raise AvoXaiError(f"{option} {part}: not a sequence id or range; give ids like 07, a list "
+                              "03,05 or a range 03-07")
+        first, last = int(ends[0]), int(ends[-1])
+        if last < first:
+            raise AvoXaiError(f"{option} {part}: a range runs upwards, e.g. {last:02d}-{first:02d}")
+        out += [f"{k:02d}" for k in range(first, last + 1)]
     return out
 
 

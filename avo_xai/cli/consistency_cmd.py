@@ -22,6 +22,8 @@ from avo_xai.cli.saliency_cmd import ig_options
 @click.option("--class-map", type=click.Path(path_type=Path), default=None, help="JSON class map of the masks.")
 @click.option("--mask-encoding", type=click.Choice(["auto", "ids", "train_ids", "palette"]), default="auto",
               show_default=True)
+@click.option("--resize-masks", is_flag=True,
+              help="Accept masks of another aspect ratio than the frames and stretch them (nearest neighbour).")
 @click.option("--seq", default="07", show_default=True, help="Sequence id.")
 @click.option("--frames", "frame_range", default="100:150", show_default=True, help="START:END (END exclusive).")
 @models_option
@@ -29,7 +31,7 @@ from avo_xai.cli.saliency_cmd import ig_options
 @click.option("--camera", default=None)
 @ig_options
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=None)
-def consistency(seg_masks, class_map, mask_encoding, seq, frame_range, models, kitti_root, camera, target, baseline,
+def consistency(seg_masks, class_map, mask_encoding, resize_masks, seq, frame_range, models, kitti_root, camera, target, baseline,
                 steps, tolerance, max_steps, no_cache, out) -> None:
     """Attribution mass per category and frame, top-category timelines, stability summary."""
     from avo_xai.analyses.consistency import run_consistency, write_consistency
@@ -38,11 +40,19 @@ def consistency(seg_masks, class_map, mask_encoding, seq, frame_range, models, k
     from avo_xai.attribution.cache import AttributionCache
     from avo_xai.attribution.engine import IGSettings
     from avo_xai.cli._analysis import echo_moving_share, load_models, open_sequence
+    from avo_xai.cli._output import check_result_out
 
+    inputs = (kitti_root, models, seg_masks, class_map)
+    if out is not None:  # before anything runs (the built-in data may need rendering first)
+        check_result_out(out, "consistency", *inputs)
     (seq_id,) = parse_seqs(seq)[:1]
     source = resolve_data(kitti_root, [seq_id])
     sequence, frames = open_sequence(source, seq_id, camera, frame_range, target)
-    segmentation = SegmentationSource.for_sequence(sequence, seg_masks, class_map, mask_encoding)
+    if out is None:
+        out = Path("runs") / f"consistency-{seq_id}-{frames.start}-{frames.stop}"
+        check_result_out(out, "consistency", *inputs)
+    segmentation = SegmentationSource.for_sequence(sequence, seg_masks, class_map, mask_encoding,
+                                                   resize_masks=resize_masks)
     segmentation.require([frames.start - 1, *frames])
     segmentation.labels(frames.start, (8, 8))  # decode one mask now: unknown labels fail before IG runs
     loaded = load_models(split_list(models, "--models"))
@@ -50,7 +60,6 @@ def consistency(seg_masks, class_map, mask_encoding, seq, frame_range, models, k
     run = run_saliency(loaded, sequence, frames, settings, cache=None if no_cache else AttributionCache(),
                        data_label=source.label)
     result = run_consistency(run.results, segmentation, seq_id)
-    out = out or Path("runs") / f"consistency-{seq_id}-{frames.start}-{frames.stop}"
     write_consistency(result, run, out, source, segmentation)
     for note in result.notes:
         click.echo(f"note: {note}")

@@ -27,11 +27,13 @@ from avo_xai.cli._common import (
 @click.option("--out", required=True, type=click.Path(file_okay=False, path_type=Path))
 def evaluate(seqs, models, kitti_root, camera, backend, mirror, out) -> None:
     """Trajectories as KITTI pose files, metrics.json, a Table-1 comparison and report.html."""
+    from avo_xai.cli._output import check_result_out
     from avo_xai.evaluation.bundle import write_evaluation
     from avo_xai.evaluation.evaluate import evaluate_models
     from avo_xai.models import zoo
     from avo_xai.models.onnx_cache import cached_onnx
 
+    check_result_out(out, "evaluate", kitti_root, models)  # before anything runs
     seq_ids = parse_seqs(seqs)
     loaded = {}
     for spec in split_list(models, "--models"):

@@ -11,30 +11,20 @@ from avo_xai.errors import AvoXaiError
 
 
 def parse_sequences(text: str) -> list[str]:
-    """"00-10", "03,05,07" or "07" -> two-digit ids."""
-    out: list[str] = []
-    for part in text.split(","):
-        part = part.strip()
-        try:
-            if "-" in part:
-                a, b = (int(x) for x in part.split("-"))
-                out += [f"{k:02d}" for k in range(a, b + 1)]
-            elif part:
-                out.append(f"{int(part):02d}")
-        except ValueError:
-            raise AvoXaiError(f"--seqs {text!r}: give ids like 07, a list 03,05 or a range 00-10") from None
-    if not out:
-        raise AvoXaiError("--seqs is empty; give ids like 07, 03,05 or 00-10")
-    return out
+    """"00-10", "03,05,07" or "07" -> two-digit ids (the parser of every --seq option)."""
+    from avo_xai.cli._common import parse_seqs
+
+    return parse_seqs(text, "--seqs")
 
 
-def parse_size(text: str) -> tuple[int, int]:
+def parse_size(text: str, option: str = "--size") -> tuple[int, int]:
+    """``"HEIGHTxWIDTH"`` -> (h, w); errors name ``option``, the option the text came from."""
     try:
         h, w = (int(v) for v in text.lower().split("x"))
     except ValueError:
-        raise AvoXaiError(f"--size {text!r}: give HEIGHTxWIDTH, e.g. 128x416") from None
+        raise AvoXaiError(f"{option} {text!r}: give HEIGHTxWIDTH, e.g. 128x416") from None
     if h < 16 or w < 16 or h > 2000 or w > 4000:
-        raise AvoXaiError(f"--size {text}: height and width must lie in 16..2000 and 16..4000")
+        raise AvoXaiError(f"{option} {text}: height and width must lie in 16..2000 and 16..4000")
     return h, w
 
 

@@ -7,6 +7,7 @@ from __future__ import annotations
 import os
 import re
 import warnings
+import zlib
 from pathlib import Path
 
 import cv2
@@ -53,6 +54,50 @@ def parse_frame_range(text: str | None, n_frames: int, source: str,
     return range(start, end)
 
 
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+_JPEG_SOI = b"\xff\xd8"
+
+
+def container_damage(data: np.ndarray) -> str | None:
+    """What is wrong with a PNG's or JPEG's container (truncation, a chunk checksum), or None.
+
+    Checked before OpenCV decodes the bytes because libpng reports such damage by printing
+    "libpng error: ..." straight to stderr (and OpenCV logs "[ WARN ...]" lines of its own),
+    which would stand before our one-line error; OpenCV 4's libjpeg prints "Premature end of
+    JPEG file" and returns a half-grey image for a truncated JPEG (OpenCV 5 refuses it without
+    a reason). Other bytes are left to OpenCV, which refuses them silently."""
+    buf = memoryview(data)
+    n = len(buf)
+    if bytes(buf[:8]) == _PNG_SIGNATURE:
+        pos, first = 8, True
+        while True:
+            if pos + 12 > n:
+                return "truncated: it ends before its IEND chunk"
+            length = int.from_bytes(buf[pos:pos + 4], "big")
+            kind = bytes(buf[pos + 4:pos + 8])
+            if not kind.isalpha() or length > 0x7FFFFFFF:
+                return f"garbage where a chunk should start, at byte {pos}"
+            if first and kind != b"IHDR":
+                return f"its first chunk is {kind.decode('latin-1')}, not IHDR"
+            end = pos + 12 + length
+            if end > n:
+                return f"truncated inside its {kind.decode('latin-1')} chunk"
+            if zlib.crc32(buf[pos + 4:pos + 8 + length]) != int.from_bytes(buf[end - 4:end], "big"):
+                return f"checksum error in its {kind.decode('latin-1')} chunk at byte {pos}"
+            if kind == b"IEND":
+                return None
+            pos, first = end, False
+    if bytes(buf[:2]) == _JPEG_SOI:
+        raw = data.tobytes()
+        # entropy-coded data cannot hold an unescaped marker, so the image is complete only if
+        # an end-of-image marker follows its last start-of-scan (an EXIF thumbnail's EOI comes
+        # before the main scan and does not count)
+        last_scan = raw.rfind(b"\xff\xda")
+        if last_scan < 0 or raw.find(b"\xff\xd9", last_scan) < 0:
+            return "a truncated JPEG: no end-of-image marker after its image data"
+    return None
+
+
 def _decode(path: Path) -> np.ndarray:
     """Decode an image file as stored (any depth, any channel count); DataError if unreadable."""
     if not path.is_file():
@@ -63,6 +108,10 @@ def _decode(path: Path) -> np.ndarray:
     except OSError as err:
         raise DataError(f"cannot read image {path} ({err.strerror}); check its "
                         "permissions") from None
+    damage = container_damage(data) if data.size else None
+    if damage is not None:
+        raise DataError(f"cannot decode image {path} ({damage}); replace it with a valid PNG "
+                        "or JPEG")
     image = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
     if image is None:
         raise DataError(f"cannot decode image {path} (empty, truncated or not an image); "
@@ -77,11 +126,17 @@ def load_rgb(path: str | os.PathLike) -> np.ndarray:
     images are scaled to 8 bit (value / 257, rounded) with a warning naming the file. Other
     depths (float, signed) raise :class:`DataError`.
     """
+    return read_frame(path)[0]
+
+
+def read_frame(path: str | os.PathLike) -> tuple[np.ndarray, int]:
+    """:func:`load_rgb` and the channel count as stored: 1 (gray), 3 (colour) or 4 (with
+    alpha), so that a sequence reader can refuse a colour frame among gray ones and vice versa."""
     path = Path(path)
     image = _decode(path)
     if image.dtype == np.uint16:
         warnings.warn(f"{path} is a 16-bit image; scaled to 8 bit (value / 257) for the network",
-                      stacklevel=2)
+                      stacklevel=3)
         image = np.round(image.astype(np.float32) / 257.0).astype(np.uint8)
     elif image.dtype != np.uint8:
         raise DataError(f"image {path} has pixel type {image.dtype}; frames must be 8- or 16-bit "
@@ -89,12 +144,17 @@ def load_rgb(path: str | os.PathLike) -> np.ndarray:
     if image.ndim == 3 and image.shape[2] == 1:
         image = image[:, :, 0]
     if image.ndim == 2:
-        return np.ascontiguousarray(np.repeat(image[:, :, None], 3, axis=2))
+        return np.ascontiguousarray(np.repeat(image[:, :, None], 3, axis=2)), 1
     if image.ndim == 3 and image.shape[2] == 3:
-        return np.ascontiguousarray(cv2.cvtColor(image, cv2.COLOR_BGR2RGB))
+        return np.ascontiguousarray(cv2.cvtColor(image, cv2.COLOR_BGR2RGB)), 3
     if image.ndim == 3 and image.shape[2] == 4:
-        return np.ascontiguousarray(cv2.cvtColor(image, cv2.COLOR_BGRA2RGB))
+        return np.ascontiguousarray(cv2.cvtColor(image, cv2.COLOR_BGRA2RGB)), 4
     raise DataError(f"image {path} has shape {image.shape}; frames must be gray, RGB or RGBA")
+
+
+def is_colour(channels: int) -> bool:
+    """Whether a stored channel count (see :func:`read_frame`) is a colour image."""
+    return channels >= 3
 
 
 def load_label_image(path: str | os.PathLike) -> np.ndarray:

@@ -30,6 +30,9 @@ KITTI_ROOT_ENV = "AVO_XAI_KITTI_ROOT"
 #: Default camera preference: colour left, gray left, colour right, gray right.
 CAMERA_PREFERENCE = ("image_2", "image_0", "image_3", "image_1")
 
+#: What KITTI's camera folders hold: image_0/1 the gray stereo pair, image_2/3 the colour pair.
+_CAMERA_KIND = {"image_0": "gray", "image_1": "gray", "image_2": "colour", "image_3": "colour"}
+
 _HINT_ROOT = (f"pass --kitti-root (or set {KITTI_ROOT_ENV}) to the folder that holds sequences/ "
               "and poses/")
 
@@ -337,20 +340,41 @@ class KittiSequence:
                                          where=str(self.camera_dir))
 
     @cached_property
+    def _frame0(self) -> tuple[tuple[int, int], int]:
+        """(H, W) and stored channel count of frame 0, which every frame must share."""
+        rgb, channels = _frames.read_frame(self.frame_path(0))
+        return (int(rgb.shape[0]), int(rgb.shape[1])), channels
+
+    @property
     def image_size(self) -> tuple[int, int]:
         """(H, W) of frame 0; the size every frame of the sequence must have."""
-        return tuple(_frames.load_rgb(self.frame_path(0)).shape[:2])
+        return self._frame0[0]
+
+    @property
+    def is_colour(self) -> bool:
+        """Whether frame 0 (and so every frame) is a colour image; gray frames are replicated."""
+        return _frames.is_colour(self._frame0[1])
 
     def load_rgb(self, i: int) -> np.ndarray:
-        """Frame ``i`` as ``uint8 (H, W, 3)`` RGB (gray replicated); its size is checked."""
+        """Frame ``i`` as ``uint8 (H, W, 3)`` RGB (gray replicated); its size and whether it is
+        gray or colour are checked against frame 0."""
         path = self.frame_path(i)
-        rgb = _frames.load_rgb(path)
+        rgb, channels = _frames.read_frame(path)
         if rgb.shape[:2] != self.image_size:
             h, w = rgb.shape[:2]
             h0, w0 = self.image_size
             raise DataError(f"{path} is {w}x{h} pixels but frame 0 of sequence {self.seq} is "
                             f"{w0}x{h0}; all frames of a sequence must have one size: resize or "
                             "replace this frame")
+        if _frames.is_colour(channels) != self.is_colour:
+            # a gray frame among colour ones (or the reverse) would reach the network as a
+            # different kind of input without a word
+            kind, kind0 = ("colour", "gray") if _frames.is_colour(channels) else ("gray", "colour")
+            expected = _CAMERA_KIND.get(self.camera)
+            camera = f"; {self.camera} is KITTI's {expected} camera" if expected else ""
+            raise DataError(f"{path} is a {kind} image but frame 0 of sequence {self.seq} is "
+                            f"{kind0}{camera}: all frames of a sequence must be gray or all "
+                            f"colour: convert or replace this frame")
         return rgb
 
     def load_input(self, i: int, size: tuple[int, int] | None = None) -> np.ndarray:

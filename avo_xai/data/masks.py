@@ -26,6 +26,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from avo_xai.data.frames import container_damage
 from avo_xai.data.labels import LabelSet
 from avo_xai.errors import DataError
 
@@ -63,6 +64,13 @@ def read_mask(path: str | os.PathLike, label_set: LabelSet | None = None,
     label_set = _resolve_label_set(label_set, encoding)
     path = Path(path)
     return _decode(path, _read_image(path), label_set, encoding)
+
+
+def same_aspect(size: tuple[int, int], other: tuple[int, int]) -> bool:
+    """Whether two (H, W) sizes have one aspect ratio up to the rounding of a resize (a pixel
+    either way), so that a nearest-neighbour resize scales without stretching."""
+    (h, w), (h0, w0) = size, other
+    return abs(h * w0 - w * h0) <= h0 + w0
 
 
 def resize_nearest(values: np.ndarray, size: tuple[int, int]) -> np.ndarray:
@@ -218,7 +226,17 @@ def _read_image(path: Path) -> np.ndarray:
     """The image as stored: (H, W) gray, or (H, W, 3) RGB with any alpha channel dropped."""
     if not path.is_file():
         raise DataError(f"mask {path} does not exist; check the masks folder")
-    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    try:
+        data = np.fromfile(path, dtype=np.uint8)
+    except OSError as err:
+        raise DataError(f"mask {path} cannot be read ({err.strerror}); check its "
+                        "permissions") from None
+    # a damaged PNG is refused before OpenCV sees it: libpng would print its complaint on stderr
+    damage = container_damage(data) if data.size else "empty file"
+    if damage is not None:
+        raise DataError(f"mask {path} cannot be read as an image ({damage}); replace or "
+                        "remove it")
+    image = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
     if image is None or image.size == 0:
         raise DataError(f"mask {path} cannot be read as an image (corrupt or not a PNG); "
                         "replace or remove it")
@@ -267,6 +285,11 @@ def _decode_palette(path: Path, rgb: np.ndarray, label_set: LabelSet) -> np.ndar
         shown = ", ".join(str(((c >> 16) & 255, (c >> 8) & 255, c & 255))
                           for c in unknown[:_LISTED])
         more = f" ... ({len(unknown)} in all)" if len(unknown) > _LISTED else ""
+        if np.array_equal(rgb[..., 0], rgb[..., 1]) and np.array_equal(rgb[..., 0], rgb[..., 2]):
+            # a single-channel label image saved as RGB: its colours are label values
+            raise DataError(f"mask {path} holds colours {shown}{more} (RGB) not in the palette of "
+                            f"{label_set.name}, and its three channels are equal: it looks like "
+                            "label values saved as RGB; pass --mask-encoding ids (encoding='ids')")
         raise DataError(f"mask {path} holds colours {shown}{more} (RGB) not in the palette of "
                         f"{label_set.name}; pass a class map (--class-map) or fix the masks")
     lut = np.array([palette[c] for c in colours.tolist()], dtype=np.int32)

@@ -12,6 +12,13 @@ import numpy as np
 from avo_xai._fs import atomic_file
 from avo_xai.errors import DataError
 
+#: How far a pose's rotation part may be from a rotation: max |R^T R - I| and |det R - 1|.
+#: KITTI files print 7 significant digits, so their rotations are orthonormal only to about 1e-6
+#: (the ground truth of 00-10 and ORB-SLAM2/S-PTAM estimates: at most 8e-7); 1e-3 accepts such
+#: rounding by a wide margin and refuses anything that is not a rotation (a scaled diagonal, a
+#: reflection, a zero row), which would otherwise give wrong errors without a word.
+ROTATION_TOLERANCE = 1e-3
+
 
 @dataclass(frozen=True)
 class PoseFile:
@@ -31,13 +38,15 @@ class PoseFile:
 
 
 def read_pose_file(path: str | os.PathLike) -> PoseFile:
-    """Read a KITTI pose file; a malformed line raises :class:`DataError` naming its number."""
+    """Read a KITTI pose file; a malformed line (not 12 or 13 numbers, NaN or infinity, a
+    rotation part that is not a rotation) raises :class:`DataError` naming its number."""
     path = Path(path)
     if not path.is_file():
         raise DataError(f"pose file {path} does not exist; give the path of a KITTI pose file "
                         "(12 numbers a line, or a frame index followed by 12 numbers)")
     poses: list[np.ndarray] = []
     indices: list[int] = []
+    linenos: list[int] = []
     indexed: bool | None = None
     with open(path, encoding="utf-8") as fh:
         for lineno, line in enumerate(fh, start=1):
@@ -71,13 +80,36 @@ def read_pose_file(path: str | os.PathLike) -> PoseFile:
             pose = np.eye(4)
             pose[:3, :4] = np.asarray(values).reshape(3, 4)
             poses.append(pose)
+            linenos.append(lineno)
     if not poses:
         raise DataError(f"pose file {path} is empty; it must hold one pose a line")
+    _check_rotations(path, np.stack(poses), linenos)
     idx = np.asarray(indices, dtype=np.int64)
     if len(np.unique(idx)) != len(idx):
         dup = int(idx[np.argmax(np.bincount(idx))])
         raise DataError(f"{path}: frame index {dup} appears more than once; keep one pose a frame")
     return PoseFile(path=path, poses=np.stack(poses), indices=idx, indexed=bool(indexed))
+
+
+def _check_rotations(path: Path, poses: np.ndarray, linenos: list[int]) -> None:
+    """Refuse the first pose whose 3x3 part is not a rotation (orthonormal, det +1) within
+    :data:`ROTATION_TOLERANCE`, naming its line."""
+    R = poses[:, :3, :3]
+    ortho = np.abs(np.einsum("nji,njk->nik", R, R) - np.eye(3)).max(axis=(1, 2))
+    det = np.linalg.det(R)
+    bad = np.flatnonzero((ortho > ROTATION_TOLERANCE) | (np.abs(det - 1.0) > ROTATION_TOLERANCE))
+    if not bad.size:
+        return
+    k = int(bad[0])
+    where = f"{path}:{linenos[k]}"
+    more = f" ({bad.size} such lines in all)" if bad.size > 1 else ""
+    fix = ("a line holds [R | t] row-major, R a rotation (orthonormal, det +1); fix or remove "
+           "that pose")
+    if not np.any(R[k]):
+        raise DataError(f"{where}: the rotation part is all zeros{more}; {fix}")
+    what = "a reflection" if det[k] < 0 else "not a rotation"
+    raise DataError(f"{where}: the rotation part is {what} (max |R^T R - I| = {ortho[k]:.3g}, "
+                    f"det {det[k]:.4g}; tolerance {ROTATION_TOLERANCE:g}){more}; {fix}")
 
 
 def write_pose_file(path: str | os.PathLike, poses: np.ndarray,

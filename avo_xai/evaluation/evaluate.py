@@ -18,6 +18,9 @@ from avo_xai.models.checkpoint import Checkpoint
 from avo_xai.models.vonet import VONet
 
 ZERO_MOTION = "zero-motion"
+#: The per-(model, sequence) numbers of a record: None throughout where there is no ground truth.
+METRIC_COLUMNS = ("t_rel_percent", "r_rel_deg_per_100m", "r_rel_deg_per_m", "ate_rmse_m", "rpe_trans_m",
+                  "rpe_rot_deg")
 MIRRORED = "-mirrored"  # suffix of a mirror-image sequence's id
 
 
@@ -34,8 +37,8 @@ class EvaluationRecord:
 
     def to_dict(self) -> dict:
         base = {"model": self.model, "seq": self.seq, "note": self.note or None}
-        if self.metrics is None:
-            return base | {"t_rel_percent": None, "r_rel_deg_per_100m": None, "r_rel_deg_per_m": None}
+        if self.metrics is None:  # no ground truth: every metric column, empty
+            return base | dict.fromkeys(METRIC_COLUMNS)
         return base | self.metrics.to_dict()
 
 
@@ -50,8 +53,9 @@ class EvaluationResult:
     backend: str = "torch"
 
     def table(self, metric: str = "t_rel_percent") -> pd.DataFrame:
-        """Sequences x models of one metric."""
+        """Sequences x models of one metric (NaN where a sequence has no ground truth)."""
         df = pd.DataFrame([r.to_dict() for r in self.records])
+        df[metric] = pd.to_numeric(df[metric])  # None -> NaN, also where no record has a value
         return df.pivot(index="seq", columns="model", values=metric)
 
     def table1(self) -> pd.DataFrame:
@@ -120,8 +124,8 @@ def evaluate_models(models: dict[str, tuple[VONet, Checkpoint]], root: Path, seq
 
 
 def _record(model: str, seq: str, gt, est, note: str) -> EvaluationRecord:
-    if gt is None:
-        return EvaluationRecord(model, seq, None, note=note)
+    if gt is None:  # the trajectory is still written; metrics need ground truth
+        return EvaluationRecord(model, seq, None, note=f"{note}; trajectory written, no metrics")
     m = evaluate_odometry(gt, est)
     return EvaluationRecord(model, seq, m, note=m.note or "")
 

@@ -25,6 +25,12 @@ def resolve(spec: str) -> Path:
                                   "avo-xai or pass a checkpoint path to --models")
         return path
     path = Path(spec).expanduser()
+    if path.is_dir():
+        found = sorted(p.name for p in path.glob("*.pt") if p.is_file())
+        shown = ", ".join(found[:5]) + (f", ... ({len(found)} in all)" if len(found) > 5 else "")
+        inside = f" (it holds {shown})" if found else " (it holds no .pt files)"
+        raise CheckpointError(f"{spec} is a folder, not a checkpoint{inside}; give a checkpoint file inside "
+                              "it, e.g. the --out of `avo-xai train`")
     if not path.exists():
         raise CheckpointError(f"{spec!r} is neither a zoo model ({', '.join(ZOO)}) nor an existing checkpoint "
                               "file; `avo-xai zoo` lists the models")

@@ -25,7 +25,10 @@ _CHUNK = 12  # frames per worker task
 
 @dataclass
 class SequenceSummary:
-    """What a generated sequence holds; written as ``sequences/NN/synthetic.json``."""
+    """What a generated sequence holds; written as ``sequences/NN/synthetic.json``.
+
+    ``seconds`` (the wall-clock time of the render) is for the caller to print: it is not
+    written, so that the same spec gives byte-identical files (0.0 in a summary read back)."""
 
     seq: str
     n_frames: int
@@ -38,13 +41,17 @@ class SequenceSummary:
     frames_with_moving_objects: int
     mean_moving_area: float
     max_moving_area: float
-    seconds: float
+    seconds: float = 0.0
     generator_version: str = GENERATOR_VERSION
 
     @property
     def frames_per_second(self) -> float:
-        return self.n_frames / max(self.seconds, 1e-9)
+        """Render speed; NaN for a summary read back from disk (its time is not stored)."""
+        return self.n_frames / self.seconds if self.seconds > 0 else float("nan")
 
+
+#: SequenceSummary fields kept out of synthetic.json (they are not a property of the data)
+_NOT_WRITTEN = ("seconds",)
 
 _WORKER_CACHE: dict[SequenceSpec, SyntheticSequence] = {}
 
@@ -111,7 +118,9 @@ def write_sequence(spec: SequenceSpec, root: str | os.PathLike, workers: int | N
             frames_with_moving_objects=int((areas > 0).sum()),
             mean_moving_area=round(float(areas.mean()), 5), max_moving_area=round(float(areas.max()), 5),
             seconds=round(time.perf_counter() - t0, 2))
-        info = asdict(summary) | {"spec": asdict(spec), "frame_rate_hz": FRAME_RATE}
+        # no timings in the data: they differ from run to run (see SequenceSummary)
+        info = {k: v for k, v in asdict(summary).items() if k not in _NOT_WRITTEN}
+        info |= {"spec": asdict(spec), "frame_rate_hz": FRAME_RATE}
         (tmp / "synthetic.json").write_text(json.dumps(info, indent=2))
         (root / "poses").mkdir(parents=True, exist_ok=True)
         if final.exists():
