@@ -100,6 +100,8 @@ def result_kind(folder: str | Path) -> str | None:
 def checkpoint_record(ckpt) -> dict:
     """What a manifest says about a model: file, sha256, architecture, configuration, training."""
     prov = ckpt.provenance or {}
-    return {"path": str(ckpt.path), "sha256": ckpt.sha256, "arch": ckpt.arch, "config": ckpt.config.name,
+    config = getattr(getattr(ckpt, "config", None), "name", None) or getattr(ckpt, "config_name", None)
+    return {"path": str(ckpt.path), "sha256": ckpt.sha256, "arch": ckpt.arch, "config": config,
+            "kind": getattr(ckpt, "kind", "avo-xai"),
             "input_size": list(ckpt.input_size), "trained_on": prov.get("data"),
             "train_seqs": prov.get("train_seqs"), "epochs": prov.get("epochs")}

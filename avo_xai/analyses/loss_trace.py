@@ -13,7 +13,7 @@ import torch
 
 from avo_xai.data.kitti import KittiSequence
 from avo_xai.errors import AvoXaiError
-from avo_xai.geometry import se3_exp, se3_inverse
+from avo_xai.geometry import se3_exp, se3_inverse, targets_from_poses
 from avo_xai.inference.frames import FrameStack
 from avo_xai.inference.runner import predict_sequence
 from avo_xai.models.checkpoint import Checkpoint
@@ -87,7 +87,10 @@ def run_loss_trace(models: dict[str, tuple[VONet, Checkpoint]], sequence: KittiS
         pred = predict_sequence(model, stacks[size], backend=backend, onnx_path=(onnx_paths or {}).get(name),
                                 progress=progress)
         idx = np.array([t for t in frames]) - 1  # xi[k] joins frames k and k+1
-        df = per_frame_errors(pred.xi[idx], rel[idx], ckpt.target_cov)
+        cov = ckpt.target_cov
+        if cov is None:  # a model from elsewhere: whiten by this sequence's own motion statistics
+            cov = np.cov(targets_from_poses(sequence.poses), rowvar=False) + 1e-12 * np.eye(6)
+        df = per_frame_errors(pred.xi[idx], rel[idx], cov)
         df.insert(0, "frame", list(frames))
         df.insert(0, "model", name)
         rows.append(df)

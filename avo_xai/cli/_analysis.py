@@ -5,13 +5,14 @@ from __future__ import annotations
 from avo_xai.errors import AvoXaiError
 
 
-def load_models(specs: list[str]) -> dict:
-    from avo_xai.models import zoo
+def load_models(specs: list[str], device=None) -> dict:
+    """name -> (model, checkpoint or card) for every ``--models`` entry, on ``device``."""
+    from avo_xai.models.loading import display_name, load_model
 
     loaded = {}
     for spec in specs:
-        model, ckpt = zoo.load(spec)
-        name = zoo.display_name(spec, ckpt)
+        model, ckpt = load_model(spec, device or "cpu")
+        name = display_name(spec, ckpt)
         if name in loaded:
             raise AvoXaiError(f"--models names {name} twice; give each model once")
         loaded[name] = (model, ckpt)

@@ -63,4 +63,9 @@ kitti_root_option = click.option(
     help="KITTI odometry root (or $AVO_XAI_KITTI_ROOT); default: the built-in synthetic data.")
 models_option = click.option(
     "--models", default="avo,deepvo", show_default=True,
-    help="Comma-separated zoo names or checkpoint paths.")
+    help="Comma-separated zoo names (avo, deepvo), avo-xai checkpoint paths, deepvo-pytorch:PATH[:HxW] "
+         "(a DeepVO-pytorch state_dict; default 184x608) or python:FILE.py[:FACTORY] (your own module: "
+         "the file is imported, which runs it; load only files you trust).")
+device_option = click.option(
+    "--device", default="auto", show_default=True, metavar="DEVICE",
+    help="cpu, cuda, cuda:N, or auto (CUDA when present).")

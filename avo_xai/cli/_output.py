@@ -3,10 +3,12 @@ before any work (see :func:`avo_xai._fs.check_output_dir`)."""
 
 from __future__ import annotations
 
+import contextlib
 import os
 from pathlib import Path
 
 from avo_xai._fs import check_output_dir, check_output_file
+from avo_xai.errors import AvoXaiError
 
 
 def model_files(models: str | None) -> list[Path]:
@@ -19,7 +21,20 @@ def model_files(models: str | None) -> list[Path]:
     out = []
     for spec in (s.strip() for s in models.split(",")):
         if spec:
-            out.append(zoo.WEIGHTS_DIR / zoo.ZOO[spec] if spec in zoo.ZOO else Path(spec).expanduser())
+            if spec in zoo.ZOO:
+                out.append(zoo.WEIGHTS_DIR / zoo.ZOO[spec])
+            elif spec.startswith("deepvo-pytorch:"):
+                from avo_xai.models.deepvo_pytorch import parse_deepvo_pytorch_spec
+
+                with contextlib.suppress(AvoXaiError):
+                    out.append(parse_deepvo_pytorch_spec(spec)[0])
+            elif spec.startswith("python:"):
+                from avo_xai.models.user_module import parse_python_spec
+
+                with contextlib.suppress(AvoXaiError):
+                    out.append(parse_python_spec(spec)[0])
+            else:
+                out.append(Path(spec).expanduser())
     return out
 
 

@@ -7,6 +7,7 @@ from pathlib import Path
 import click
 
 from avo_xai.cli._common import (
+    device_option,
     kitti_root_option,
     models_option,
     parse_seqs,
@@ -27,13 +28,15 @@ from avo_xai.cli.saliency_cmd import ig_options
 @click.option("--seq", default="07", show_default=True, help="Sequence id.")
 @click.option("--frames", "frame_range", default="100:150", show_default=True, help="START:END (END exclusive).")
 @models_option
+@device_option
 @kitti_root_option
 @click.option("--camera", default=None)
 @ig_options
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=None)
-def consistency(seg_masks, class_map, mask_encoding, resize_masks, seq, frame_range, models, kitti_root, camera, target, baseline,
-                steps, tolerance, max_steps, no_cache, out) -> None:
+def consistency(seg_masks, class_map, mask_encoding, resize_masks, seq, frame_range, models, device, kitti_root,
+                camera, target, baseline, steps, tolerance, max_steps, no_cache, out) -> None:
     """Attribution mass per category and frame, top-category timelines, stability summary."""
+    from avo_xai._device import resolve_device
     from avo_xai.analyses.consistency import run_consistency, write_consistency
     from avo_xai.analyses.saliency import run_saliency
     from avo_xai.analyses.segmentation import SegmentationSource
@@ -41,6 +44,8 @@ def consistency(seg_masks, class_map, mask_encoding, resize_masks, seq, frame_ra
     from avo_xai.attribution.engine import IGSettings
     from avo_xai.cli._analysis import echo_moving_share, load_models, open_sequence
     from avo_xai.cli._output import check_result_out
+
+    dev = resolve_device(device)
 
     inputs = (kitti_root, models, seg_masks, class_map)
     if out is not None:  # before anything runs (the built-in data may need rendering first)
@@ -55,7 +60,7 @@ def consistency(seg_masks, class_map, mask_encoding, resize_masks, seq, frame_ra
                                                    resize_masks=resize_masks)
     segmentation.require([frames.start - 1, *frames])
     segmentation.labels(frames.start, (8, 8))  # decode one mask now: unknown labels fail before IG runs
-    loaded = load_models(split_list(models, "--models"))
+    loaded = load_models(split_list(models, "--models"), dev)
     settings = IGSettings(target=target, baseline=baseline, steps=steps, tolerance=tolerance, max_steps=max_steps)
     run = run_saliency(loaded, sequence, frames, settings, cache=None if no_cache else AttributionCache(),
                        data_label=source.label)

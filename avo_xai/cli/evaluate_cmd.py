@@ -7,6 +7,7 @@ from pathlib import Path
 import click
 
 from avo_xai.cli._common import (
+    device_option,
     kitti_root_option,
     models_option,
     parse_seqs,
@@ -18,6 +19,7 @@ from avo_xai.cli._common import (
 @click.command()
 @click.option("--seq", "seqs", required=True, help="Sequence ids: 07, 03,05,07 or 03-07.")
 @models_option
+@device_option
 @kitti_root_option
 @click.option("--camera", default=None, help="Camera folder (default: image_2 if present, else image_0).")
 @click.option("--backend", type=click.Choice(["torch", "onnxruntime"]), default="onnxruntime", show_default=True)
@@ -25,22 +27,26 @@ from avo_xai.cli._common import (
               help="Also evaluate every sequence mirrored left-right (frames and poses), as <seq>-mirrored: "
                    "a second drive of the same difficulty, to see how much one sequence's t_rel is chance.")
 @click.option("--out", required=True, type=click.Path(file_okay=False, path_type=Path))
-def evaluate(seqs, models, kitti_root, camera, backend, mirror, out) -> None:
+def evaluate(seqs, models, device, kitti_root, camera, backend, mirror, out) -> None:
     """Trajectories as KITTI pose files, metrics.json, a Table-1 comparison and report.html."""
     from avo_xai.cli._output import check_result_out
     from avo_xai.evaluation.bundle import write_evaluation
     from avo_xai.evaluation.evaluate import evaluate_models
-    from avo_xai.models import zoo
+    from avo_xai._device import resolve_device
+    from avo_xai.cli._analysis import load_models
     from avo_xai.models.onnx_cache import cached_onnx
+    from avo_xai.models.vonet import VONet
 
+    dev = resolve_device(device)
     check_result_out(out, "evaluate", kitti_root, models)  # before anything runs
     seq_ids = parse_seqs(seqs)
-    loaded = {}
-    for spec in split_list(models, "--models"):
-        model, ckpt = zoo.load(spec)
-        loaded[zoo.display_name(spec, ckpt)] = (model, ckpt)
+    loaded = load_models(split_list(models, "--models"), dev)
     source = resolve_data(kitti_root, seq_ids)
-    onnx = {n: cached_onnx(m, c) for n, (m, c) in loaded.items()} if backend == "onnxruntime" else None
+    if dev.type != "cpu":
+        backend = "torch"  # onnxruntime runs here on the CPU only
+    # only avo-xai's own networks export to ONNX; the others run on torch
+    onnx = ({n: cached_onnx(m, c) for n, (m, c) in loaded.items() if isinstance(m, VONet)}
+            if backend == "onnxruntime" else None)
     result = evaluate_models(loaded, source.root, seq_ids, backend=backend, onnx_paths=onnx, camera=camera,
                              mirror=mirror)
     write_evaluation(result, out, source)

@@ -7,6 +7,7 @@ from pathlib import Path
 import click
 
 from avo_xai.cli._common import (
+    device_option,
     kitti_root_option,
     models_option,
     parse_seqs,
@@ -19,6 +20,7 @@ from avo_xai.cli._common import (
 @click.option("--seq", required=True, help="Sequence id, e.g. 07.")
 @click.option("--frames", "frame_range", default=None, help="START:END (END exclusive).")
 @models_option
+@device_option
 @kitti_root_option
 @click.option("--camera", default=None)
 @click.option("--seg-masks", type=click.Path(path_type=Path), default=None,
@@ -30,15 +32,18 @@ from avo_xai.cli._common import (
               help="Accept masks of another aspect ratio than the frames and stretch them (nearest neighbour).")
 @click.option("--backend", type=click.Choice(["torch", "onnxruntime"]), default="onnxruntime", show_default=True)
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=None)
-def loss(seq, frame_range, models, kitti_root, camera, seg_masks, class_map, mask_encoding, resize_masks, backend,
+def loss(seq, frame_range, models, device, kitti_root, camera, seg_masks, class_map, mask_encoding, resize_masks, backend,
          out) -> None:
     """Per-frame loss, translation and rotation errors; loss.csv, a plot and report.html."""
     from avo_xai.analyses.loss_trace import run_loss_trace, write_loss_trace
     from avo_xai.analyses.segmentation import SegmentationSource
     from avo_xai.cli._analysis import load_models, open_sequence
     from avo_xai.cli._output import check_result_out
+    from avo_xai._device import resolve_device
     from avo_xai.models.onnx_cache import cached_onnx
+    from avo_xai.models.vonet import VONet
 
+    dev = resolve_device(device)
     inputs = (kitti_root, models, seg_masks, class_map)
     if out is not None:  # before anything runs (the built-in data may need rendering first)
         check_result_out(out, "loss", *inputs)
@@ -48,13 +53,17 @@ def loss(seq, frame_range, models, kitti_root, camera, seg_masks, class_map, mas
     if out is None:
         out = Path("runs") / f"loss-{seq_id}-{frames.start}-{frames.stop}"
         check_result_out(out, "loss", *inputs)
-    loaded = load_models(split_list(models, "--models"))
+    loaded = load_models(split_list(models, "--models"), dev)
+    if dev.type != "cpu":
+        backend = "torch"  # onnxruntime runs here on the CPU only
     segmentation = None
     if seg_masks is not None or "semantic" in sequence.aux_folders():
         segmentation = SegmentationSource.for_sequence(sequence, seg_masks, class_map, mask_encoding,
                                                        resize_masks=resize_masks)
         segmentation.require(list(frames))
-    onnx = {n: cached_onnx(m, c) for n, (m, c) in loaded.items()} if backend == "onnxruntime" else None
+    # only avo-xai's own networks export to ONNX; the others run on torch
+    onnx = ({n: cached_onnx(m, c) for n, (m, c) in loaded.items() if isinstance(m, VONet)}
+            if backend == "onnxruntime" else None)
     trace = run_loss_trace(loaded, sequence, frames, backend=backend, onnx_paths=onnx, segmentation=segmentation)
     write_loss_trace(trace, out, source)
     for note in segmentation.notes if segmentation is not None else []:

@@ -7,6 +7,7 @@ from pathlib import Path
 import click
 
 from avo_xai.cli._common import (
+    device_option,
     kitti_root_option,
     models_option,
     parse_seqs,
@@ -39,15 +40,17 @@ def ig_options(fn):
 @click.option("--seq", required=True, help="Sequence id, e.g. 07.")
 @click.option("--frames", "frame_range", default=None, help="START:END (END exclusive), e.g. 100:150.")
 @models_option
+@device_option
 @kitti_root_option
 @click.option("--camera", default=None, help="Camera folder (default: image_2 if present, else image_0).")
 @ig_options
 @click.option("--animation", type=click.Choice(["gif", "mp4"]), default="gif", show_default=True)
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Result folder (default: runs/saliency-SEQ-START-END).")
-def saliency(seq, frame_range, models, kitti_root, camera, target, baseline, steps, tolerance, max_steps,
+def saliency(seq, frame_range, models, device, kitti_root, camera, target, baseline, steps, tolerance, max_steps,
              no_cache, animation, out) -> None:
     """Which pixels of both input frames drive each model's pose estimate."""
+    from avo_xai._device import resolve_device
     from avo_xai.analyses.saliency import run_saliency, write_saliency
     from avo_xai.attribution.cache import AttributionCache
     from avo_xai.attribution.engine import IGSettings
@@ -59,6 +62,7 @@ def saliency(seq, frame_range, models, kitti_root, camera, target, baseline, ste
     )
     from avo_xai.cli._output import check_result_out
 
+    dev = resolve_device(device)
     if out is not None:  # before anything runs (the built-in data may need rendering first)
         check_result_out(out, "saliency", kitti_root, models)
     (seq_id,) = parse_seqs(seq)[:1]
@@ -67,7 +71,7 @@ def saliency(seq, frame_range, models, kitti_root, camera, target, baseline, ste
     if out is None:
         out = Path("runs") / f"saliency-{seq_id}-{frames.start}-{frames.stop}"
         check_result_out(out, "saliency", kitti_root, models)
-    loaded = load_models(split_list(models, "--models"))
+    loaded = load_models(split_list(models, "--models"), dev)
     settings = IGSettings(target=target, baseline=baseline, steps=steps, tolerance=tolerance, max_steps=max_steps)
     segmentation = builtin_segmentation(sequence)
     run = run_saliency(loaded, sequence, frames, settings, cache=None if no_cache else AttributionCache(),

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import click
 
-from avo_xai.cli._common import kitti_root_option, parse_seqs, resolve_data, split_list
+from avo_xai.cli._common import device_option, kitti_root_option, parse_seqs, resolve_data, split_list
 
 
 @click.command()
@@ -55,10 +55,13 @@ from avo_xai.cli._common import kitti_root_option, parse_seqs, resolve_data, spl
 @click.option("--init", "init", default=None, type=click.Path(exists=True, dir_okay=False),
               help="Fine-tune: start from this checkpoint (same architecture and configuration).")
 @click.option("--resume", is_flag=True, help="Continue the run whose state sits beside --out.")
+@device_option
+@click.option("--tf32", is_flag=True, help="On a GPU, let matmuls and convolutions use TF32 (faster, ~1e-3 "
+              "relative precision); no effect on the CPU.")
 @click.option("--out", required=True, type=click.Path(dir_okay=False, path_type=Path), help="Checkpoint to write.")
 def train(arch, config_name, kitti_root, train_seqs, camera, epochs, batch_size, min_len, max_len, len_warmup, lr,
           lr_decay, threads, patience, flip, extra_seeds, input_size, eval_seqs, seed, init, skip, precision,
-          ema, loss_weighting, weight_warmup, resume, out) -> None:
+          ema, loss_weighting, weight_warmup, resume, device, tf32, out) -> None:
     """Train a VO model (Adam, random sub-sequences, early stopping on 5 % held-out data)."""
     from avo_xai.cli.synth_cmd import parse_size
     from avo_xai.errors import AvoXaiError
@@ -66,8 +69,12 @@ def train(arch, config_name, kitti_root, train_seqs, camera, epochs, batch_size,
     from avo_xai.training.trainer import TrainSettings
     from avo_xai.training.trainer import train as run_training
 
+    from avo_xai._device import resolve_device
+
+    dev = resolve_device(device)
     if min_len > max_len:
         raise AvoXaiError(f"--min-len {min_len} exceeds --max-len {max_len}")
+    eval_ids = parse_seqs(eval_seqs, "--eval-seqs") if eval_seqs else None  # a bad value fails before training
     from avo_xai.cli._output import check_output_file, data_inputs
 
     check_output_file(out, [init, *data_inputs(kitti_root)])  # never over --init or the data; before training
@@ -97,15 +104,19 @@ def train(arch, config_name, kitti_root, train_seqs, camera, epochs, batch_size,
                              lr_decay=lr_decay, threads=threads, len_warmup=len_warmup,
                              init=str(init) if init else None, skip=skip, precision=precision, ema=ema,
                              loss_weighting=loss_weighting, weight_warmup=weight_warmup)
-    result = run_training(settings, out, resume=resume)
+    if tf32 and dev.type == "cuda":
+        import torch
+
+        torch.backends.cuda.matmul.allow_tf32 = True
+        torch.backends.cudnn.allow_tf32 = True
+    result = run_training(settings, out, resume=resume, device=dev)
     click.echo(f"trained {arch}/{config.name}: {result.epochs_run} epochs in {result.seconds / 60:.1f} min, "
                f"best validation loss {result.best_val_loss:.4f} at epoch {result.best_epoch}"
                + (" (early stop)" if result.stopped_early else ""))
     if eval_seqs:
         from avo_xai.evaluation.evaluate import stamp_metrics
 
-        metrics = stamp_metrics(out, resolve_data(kitti_root, parse_seqs(eval_seqs, "--eval-seqs"), quiet=True),
-                               parse_seqs(eval_seqs, "--eval-seqs"))
+        metrics = stamp_metrics(out, resolve_data(kitti_root, eval_ids, quiet=True), eval_ids)
         for seq, m in metrics.items():
             click.echo(f"  sequence {seq}: t_rel {m['t_rel_percent']}%  r_rel {m['r_rel_deg_per_100m']} deg/100m")
     click.echo(f"wrote {out}")

@@ -67,10 +67,10 @@ def predict_sequence(model: VOModel, stack: FrameStack, backend: str = "torch",
     t0 = time.perf_counter()
     model.eval()
     natives = None
+    if backend == "onnxruntime" and not isinstance(model, VONet):
+        backend = "torch"  # only the project's networks export to ONNX; the prediction records this
     if backend == "torch":
         xi, natives = _torch_xi(model, stack, batch, progress)
-    elif not isinstance(model, VONet):
-        raise AvoXaiError("the onnxruntime backend runs avo-xai's own networks only; use --backend torch")
     else:
         from avo_xai.models.onnx_export import onnx_session
 

@@ -114,6 +114,8 @@ def _validate(model: VONet, criteria: list[torch.nn.Module], data: list[Sequence
     with torch.no_grad():
         for windows in batches:
             pairs, T = make_batch(data, windows)
+            device = next(model.parameters()).device
+            pairs, T = pairs.to(device), T.to(device)
             xi, _ = model(pairs)
             for k, criterion in enumerate(criteria):
                 loss = criterion(xi, T)
@@ -123,9 +125,9 @@ def _validate(model: VONet, criteria: list[torch.nn.Module], data: list[Sequence
 
 
 def train(settings: TrainSettings, out: str | os.PathLike, resume: bool = False,
-          progress: bool = True) -> TrainResult:
-    """Train and write the best model (by validation loss) to ``out``."""
-    run = _set_up(settings, Path(out), resume, progress)
+          progress: bool = True, device: torch.device | str = "cpu") -> TrainResult:
+    """Train on ``device`` and write the best model (by validation loss) to ``out``."""
+    run = _set_up(settings, Path(out), resume, progress, torch.device(device))
     if run.state is not None:
         _resume(run, run.state)
     # a fresh run overwrites an existing checkpoint and state; --resume continues instead
@@ -144,6 +146,7 @@ class _Run:
 
     settings: TrainSettings
     out: Path
+    device: torch.device
     spath: Path
     progress: bool
     t_start: float
@@ -169,7 +172,8 @@ class _Run:
     history: list[dict] = field(default_factory=list)
 
 
-def _set_up(settings: TrainSettings, out: Path, resume: bool, progress: bool) -> _Run:
+def _set_up(settings: TrainSettings, out: Path, resume: bool, progress: bool,
+            device: torch.device = torch.device("cpu")) -> _Run:
     """Data, split, target statistics, model (with initial weights), loss, optimiser, schedule."""
     t_start = time.perf_counter()
     encoder_dtype = _encoder_dtype(settings.precision)  # refuse a bad value before loading the data
@@ -198,17 +202,17 @@ def _set_up(settings: TrainSettings, out: Path, resume: bool, progress: bool) ->
     init_info = _initial_weights(model, settings) if settings.init and not resume else None
     # after the initial weights: the head works in units of this run's training targets
     model.set_target_statistics(torch.as_tensor(mean), torch.as_tensor(np.sqrt(np.diag(cov))))
-    model.to(memory_format=torch.channels_last)  # about 1.5x faster convolutions on CPUs
+    model.to(device=device, memory_format=torch.channels_last)  # channels_last: faster convolutions
     # the weights that are validated and saved: the moving average where there is one
     averaged = (AveragedModel(model, multi_avg_fn=get_ema_multi_avg_fn(settings.ema), use_buffers=True)
                 if settings.ema else None)
     kept = averaged.module if averaged is not None else model
     try:
-        criterion = training_criterion(settings.loss_weighting, cov)
+        criterion = training_criterion(settings.loss_weighting, cov).to(device)
     except ValueError as exc:
         raise AvoXaiError(str(exc)) from None
     # the paper's loss is what validation reports (and what the analyses trace) in every run
-    criteria = [criterion] if isinstance(criterion, PaperLoss) else [criterion, PaperLoss(cov)]
+    criteria = [criterion] if isinstance(criterion, PaperLoss) else [criterion, PaperLoss(cov).to(device)]
     # the axis variances learn 10x faster than the network, so that they settle within the first
     # epochs (at the network's rate a log-variance needs thousands of steps to reach the residual)
     groups = [{"params": list(model.parameters())}]
@@ -223,7 +227,7 @@ def _set_up(settings: TrainSettings, out: Path, resume: bool, progress: bool) ->
         "n_train_pairs": sampler.n_train_pairs, "n_val_pairs": sampler.n_val_pairs,
         "settings": settings.to_dict(), "init": init_info,
     }
-    return _Run(settings=settings, out=out, spath=state_path(out), progress=progress, t_start=t_start,
+    return _Run(settings=settings, out=out, device=device, spath=state_path(out), progress=progress, t_start=t_start,
                 encoder_dtype=encoder_dtype, data=data, sampler=sampler, mean=mean, cov=cov, model=model,
                 averaged=averaged, kept=kept, criterion=criterion, criteria=criteria, opt=opt, sched=sched,
                 provenance=provenance, flip_rng=np.random.default_rng(settings.seed + 7), state=state)
@@ -346,6 +350,7 @@ def _train_epoch(run: _Run, epoch: int) -> float | None:
     for windows in bar:
         flip = run.flip_rng.random(len(windows)) < settings.flip
         pairs, T = make_batch(run.data, windows, flip if settings.flip > 0 else None)
+        pairs, T = pairs.to(run.device), T.to(run.device)
         xi, _ = model(pairs, encoder_dtype=run.encoder_dtype)
         loss = criterion(xi, T).mean()
         if not torch.isfinite(loss):
