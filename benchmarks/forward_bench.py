@@ -9,6 +9,8 @@ for the paper configuration at 192x640), and writes the figures as JSON.
 from __future__ import annotations
 
 import argparse
+import sys
+import copy
 import json
 import os
 import tempfile
@@ -41,8 +43,12 @@ def main() -> None:
     ap.add_argument("--size", default="192x640")
     ap.add_argument("--repeats", type=int, default=30)
     ap.add_argument("--threads", type=int, default=os.cpu_count())
+    ap.add_argument("--device", default="cpu", help="where torch runs (onnxruntime: the CPU)")
     ap.add_argument("--json", default="benchmarks/results/forward_bench.json")
     args = ap.parse_args()
+    from avo_xai._device import resolve_device
+
+    device = resolve_device(args.device)
     h, w = (int(v) for v in args.size.split("x"))
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
@@ -53,9 +59,14 @@ def main() -> None:
     pair = torch.rand(1, 6, h, w) - 0.5
     state = model.zero_state(1, pair)
 
+    on_device = copy.deepcopy(model).to(device)
+    pair_d, state_d = pair.to(device), tuple(t.to(device) for t in state)
+
     def torch_step():
         with torch.no_grad():
-            model.step(pair, state)
+            on_device.step(pair_d, state_d)
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
 
     with tempfile.TemporaryDirectory() as tmp:
         path = export_step(model, Path(tmp) / "step.onnx", (h, w))
@@ -70,6 +81,7 @@ def main() -> None:
         t_ort, p90_ort = _time(lambda: sess.run(None, feeds), args.repeats)
     ratio = t_torch / t_ort
     rows = {"config": args.config, "arch": args.arch, "input": f"{h}x{w}", "threads": args.threads,
+            "torch_device": str(device),
             "torch_eager_ms": round(t_torch, 2), "torch_eager_p90_ms": round(p90_torch, 2),
             "onnxruntime_ms": round(t_ort, 2), "onnxruntime_p90_ms": round(p90_ort, 2),
             "speedup": round(ratio, 2), "target_speedup": 1.8, "max_abs_difference": err,
@@ -83,4 +95,9 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    from avo_xai.errors import AvoXaiError
+
+    try:
+        main()
+    except AvoXaiError as err:  # e.g. --device cuda on a machine without CUDA
+        sys.exit(f"{Path(__file__).name}: error: {err}")

@@ -289,4 +289,9 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    from avo_xai.errors import AvoXaiError
+
+    try:
+        main()
+    except AvoXaiError as err:  # e.g. --device cuda on a machine without CUDA
+        sys.exit(f"{Path(__file__).name}: error: {err}")

@@ -2,9 +2,8 @@
 
 PyTorch's CPU allocator is plain malloc. glibc serves blocks above its mmap threshold (at most
 32 MiB, raised on the fly) straight from the kernel and unmaps them when freed, so every IG step
-of a large model pages in its activations and oneDNN's reordered weights afresh: about 150,000
-page faults (600 MB zero-filled by the kernel) every two batches of five steps for the paper model
-at 192x640, against 20,000-35,000 with the memory kept (measured with getrusage). jemalloc or tcmalloc
+of a large model pages in its activations and oneDNN's reordered weights afresh (the README's
+performance section gives the page-fault counts, with and without this). jemalloc or tcmalloc
 would need LD_PRELOAD before start; mallopt does the same job from inside, and only while the
 block runs: afterwards glibc's default thresholds are set again and the heap is trimmed, so the
 rest of the process (and a notebook kernel) gets its memory back. Written by hand because no

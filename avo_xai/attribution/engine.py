@@ -37,9 +37,8 @@ from avo_xai.models.protocol import VOModel
 from avo_xai.models.vonet import VONet
 
 MEMORY_BUDGET_BYTES = 1.25 * 2**30  # activations of one internal batch
-# On CPUs a few IG steps a batch beat larger ones (the activations of bigger batches fall out
-# of cache; measured with benchmarks/ig_bench.py for the paper model at 192x640: 5 steps a batch
-# about 150-275 ms a step, 10 steps no faster, 20 steps about 350-390 ms).
+# On CPUs a few IG steps a batch beat larger ones: the activations of bigger batches fall out of
+# cache (benchmarks/ig_bench.py; figures in the README's performance section).
 CPU_MAX_BATCH = 5
 
 
@@ -59,8 +58,8 @@ class IGSettings:
     tolerance: float | None = None  # raise steps (doubling) until completeness <= tolerance
     max_steps: int = 400
     warn_above: float = 0.05  # completeness warning threshold
-    compile: bool = False  # torch.compile of the frozen encoder: no faster than eager channels_last
-    # on CPUs in our measurements, with a cold compile of about 85 s for the paper model
+    compile: bool = False  # torch.compile of the frozen encoder (on CPUs no faster than eager
+    # channels_last, and slow to compile cold: see the README's performance section)
     seed: int = 0
 
     def to_dict(self) -> dict:
