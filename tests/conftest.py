@@ -26,7 +26,7 @@ except ImportError:  # pragma: no cover
 
 @pytest.fixture(scope="session")
 def real_data() -> Path:
-    """The repository's real-data folder (trimmed copies of ../shared/data); never skipped."""
+    """The repository's real-data folder (trimmed copies of the shared test data); never skipped."""
     if not (REAL_DATA / "kitti_mini").is_dir():
         pytest.fail(f"real test data not found at {REAL_DATA}; it is part of the repository")
     return REAL_DATA
