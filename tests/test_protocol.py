@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 
+from avo_xai.attribution.cache import AttributionCache
 from avo_xai.attribution.engine import IGSettings, SequenceIG
 from avo_xai.data.kitti import KittiOdometry
 from avo_xai.inference.frames import FrameStack
@@ -134,7 +135,7 @@ def test_window_context_restarts_the_state_every_window(tiny_checkpoints, seq06)
         assert f.f_input == pytest.approx(float(ctx.xi_at(f.frame)[2]), rel=1e-5) and np.isfinite(f.cur).all()
 
 
-def test_callable_target_and_baseline(tiny_checkpoints, seq06):
+def test_callable_target_and_baseline(tiny_checkpoints, seq06, tmp_path):
     ckpt = load_checkpoint(tiny_checkpoints["avo"])
     net = ckpt.build_model()
     stack = FrameStack.load(seq06, range(6), ckpt.input_size, progress=False)
@@ -148,6 +149,10 @@ def test_callable_target_and_baseline(tiny_checkpoints, seq06):
     custom = SequenceIG(net, ckpt, IGSettings(target=forward_speed, baseline=gray, steps=8)).explain(
         stack, range(3, 5), progress=False)
     assert custom.target == "custom" and custom.baseline == "custom"
+    cache = AttributionCache(tmp_path / "cache")  # unnamed callables are never cached
+    SequenceIG(net, ckpt, IGSettings(target=forward_speed, baseline=gray, steps=8)).explain(
+        stack, range(3, 5), cache=cache, progress=False)
+    assert cache.hits == 0 and not any((tmp_path / "cache").rglob("*.npz"))
     for a, b in zip(named.frames, custom.frames):
         assert a.f_input == pytest.approx(b.f_input)  # the same target value
         assert b.f_baseline != pytest.approx(a.f_baseline)  # another baseline

@@ -37,12 +37,12 @@ class AttributionCache:
     def _model_key(engine, stack) -> str | None:
         """Key of the explained model and the IG settings; None for a checkpoint without a file
         hash (weights held only in memory cannot be told apart, so they are never cached)."""
-        if not engine.ckpt.sha256:
-            return None
         s = engine.settings
+        if not engine.ckpt.sha256 or s.target_name is None or s.baseline_name is None:
+            return None  # unnamed callables or tensors cannot be told apart either
         ident = {
-            "v": CACHE_VERSION, "sha": engine.ckpt.sha256, "size": list(stack.size), "target": s.target,
-            "baseline": s.baseline, "steps": s.steps, "tolerance": s.tolerance, "max_steps": s.max_steps,
+            "v": CACHE_VERSION, "sha": engine.ckpt.sha256, "size": list(stack.size), "target": s.target_name,
+            "baseline": s.baseline_name, "steps": s.steps, "tolerance": s.tolerance, "max_steps": s.max_steps,
             "seed": s.seed,
         }
         return hashlib.sha256(json.dumps(ident, sort_keys=True).encode()).hexdigest()[:24]
