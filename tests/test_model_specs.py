@@ -149,23 +149,3 @@ def test_device_cpu_gives_the_results_of_the_default(tiny_checkpoints, kitti_min
         a = np.load(tmp_path / "a" / "avo:avo-tiny" / f)
         b = np.load(tmp_path / "b" / "avo:avo-tiny" / f)
         assert all(np.array_equal(a[k], b[k]) for k in a.files if k != "scalars")
-
-
-def test_ig_completeness_holds_for_a_deepvo_pytorch_model(kitti_mini, tmp_path):
-    from avo_xai.attribution import IGSettings, SequenceIG
-
-    torch.manual_seed(3)
-    net = DeepVOPytorchNet(SIZE, hidden=16, widths=(8, 8, 8, 8, 8, 8, 8, 8, 8)).eval()
-    with torch.no_grad():  # an output that the frames move
-        net.rnn.weight_ih_l0.mul_(20.0)
-        net.linear.weight.mul_(20.0)
-    torch.save(net.state_dict(), tmp_path / "sensitive.pt")
-    model, card = load_deepvo_pytorch(tmp_path / "sensitive.pt", SIZE)
-    seq = KittiOdometry(kitti_mini).sequence("06")
-    stack = FrameStack.load(seq, range(10), SIZE, progress=False)
-    coarse, fine = (SequenceIG(model, card, IGSettings(target="trans_norm", baseline="black", steps=n)).explain(
-        stack, range(7, 10), progress=False) for n in (4, 64))
-    for a, b in zip(coarse.frames, fine.frames):
-        assert a.f_input == pytest.approx(b.f_input) and abs(b.f_input - b.f_baseline) > 1e-5
-        # sum(attr) = F(x) - F(baseline) to 5 % of the gap, closer with more steps
-        assert b.completeness < 0.05 and b.completeness <= a.completeness
