@@ -33,7 +33,7 @@ from avo_xai.attribution.targets import resolve_target, target_name
 from avo_xai.errors import AvoXaiError, NumericalError
 from avo_xai.inference.frames import FrameStack
 from avo_xai.inference.recurrent import RecurrentContext, run_context
-from avo_xai.models.protocol import VOModel
+from avo_xai.models.protocol import VOModel, device_of, state_to
 from avo_xai.models.vonet import VONet
 
 MEMORY_BUDGET_BYTES = 1.25 * 2**30  # activations of one internal batch
@@ -103,13 +103,6 @@ def memory_budget(device: torch.device) -> float:
     return MEMORY_BUDGET_BYTES
 
 
-def _device_of(model) -> torch.device:
-    try:
-        return next(model.parameters()).device
-    except (AttributeError, StopIteration):
-        return torch.device("cpu")
-
-
 class SequenceIG:
     """Integrated gradients of one model over frames of one sequence.
 
@@ -125,7 +118,7 @@ class SequenceIG:
         self.ckpt = checkpoint
         self.settings = settings
         self.name = name or checkpoint.arch
-        self.device = _device_of(self.model)
+        self.device = device_of(self.model)
         self.target = resolve_target(settings.target, checkpoint.target_cov)
         self.baseline = resolve_baseline(settings.baseline)
         self.fast = isinstance(model, VONet)
@@ -268,7 +261,7 @@ class SequenceIG:
                 if fa is None:
                     prev, cur = self._inputs(stack, t)
                     reference = context.reference_before(t)
-                    fa = self.attribute_frame(prev, cur, _to_device(context.state_before(t), self.device), t, t_star,
+                    fa = self.attribute_frame(prev, cur, state_to(context.state_before(t), self.device), t, t_star,
                                               reference=None if reference is None else reference.to(self.device))
                     if cache is not None:
                         cache.put(self, stack, fa, t_star)
@@ -280,10 +273,6 @@ class SequenceIG:
         return result
 
 
-def _to_device(state, device):
-    from avo_xai.models.protocol import rebuild_state, state_tensors
-
-    return rebuild_state(state, tuple(t.to(device) for t in state_tensors(state)))
 
 
 def completeness_warning(name: str, frames: list[FrameAttribution], warn_above: float) -> str | None:

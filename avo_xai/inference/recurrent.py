@@ -17,7 +17,15 @@ import torch
 
 from avo_xai._progress import tqdm
 from avo_xai.inference.frames import FrameStack
-from avo_xai.models.protocol import State, VOModel, concat_states, rebuild_state, select_state, state_tensors
+from avo_xai.models.protocol import (
+    State,
+    VOModel,
+    concat_states,
+    device_of,
+    rebuild_state,
+    select_state,
+    state_tensors,
+)
 
 
 @dataclass
@@ -71,13 +79,6 @@ def _model_pairs(model: VOModel, stack: FrameStack, start: int, stop: int, devic
     return stack.model_pairs(model, start, stop).to(device)
 
 
-def _device_of(model) -> torch.device:
-    try:
-        return next(model.parameters()).device
-    except (AttributeError, StopIteration):
-        return torch.device("cpu")
-
-
 def run_context(model: VOModel, stack: FrameStack, batch: int = 16, progress: bool = False,
                 keep_states: bool = True) -> RecurrentContext:
     """Run ``model`` over every pair of ``stack`` (which must start at the sequence start for a
@@ -87,7 +88,7 @@ def run_context(model: VOModel, stack: FrameStack, batch: int = 16, progress: bo
 
     t0 = time.perf_counter()
     n = len(stack.frames)
-    device = _device_of(model)
+    device = device_of(model)
     kind = model.context.kind
     with torch.no_grad():
         if isinstance(model, VONet):  # the encoder batched over pairs, then the LSTM step by step

@@ -103,6 +103,19 @@ def select_state(state: State, index: int | slice) -> State:
     return rebuild_state(state, tuple(t[sel] for t in state_tensors(state)))
 
 
+def state_to(state: State, device: torch.device | str) -> State:
+    """Every tensor of ``state`` on ``device``."""
+    return rebuild_state(state, tuple(t.to(device) for t in state_tensors(state)))
+
+
+def device_of(model) -> torch.device:
+    """Where a model's parameters live (the CPU for a model without any)."""
+    try:
+        return next(model.parameters()).device
+    except (AttributeError, StopIteration):
+        return torch.device("cpu")
+
+
 def concat_states(states: list[State]) -> State:
     """Batch-first states of one shape stacked along the batch."""
     if not states or states[0] is None:
