@@ -56,6 +56,16 @@ class GenericStep:
             reference = reference.expand(len(native), -1)
         return self.target(self.model.to_xi(native, reference), T_star)
 
+    def forward_for(self, state: State) -> Callable:
+        """The explained function ``(prev, cur, *args) -> (B,)`` for a frame whose state is
+        ``state`` (args from :meth:`args`), for captum methods."""
+        self._template = state
+        return self._forward
+
+    @staticmethod
+    def args(state: State, reference, T_star) -> tuple:
+        return (*state_tensors(state), reference, T_star)
+
     def value(self, prev: torch.Tensor, cur: torch.Tensor, state: State, reference, T_star) -> float:
         self._template = state
         with torch.no_grad():

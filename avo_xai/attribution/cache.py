@@ -20,7 +20,8 @@ from avo_xai.attribution.result import FrameAttribution
 
 # 2: the engine integrates after the first convolution (float32 rounding differs)
 # 3: content-addressed (running hash of the frames instead of the sequence path and frame count)
-CACHE_VERSION = 3
+# 4: methods other than IG; --tolerance also bounds the quadrature error
+CACHE_VERSION = 4
 
 
 class AttributionCache:
@@ -40,10 +41,12 @@ class AttributionCache:
         s = engine.settings
         if not engine.ckpt.sha256 or s.target_name is None or s.baseline_name is None:
             return None  # unnamed callables or tensors cannot be told apart either
+        if getattr(engine, "labels", None) is not None:
+            return None  # segmentation features: the masks are not part of the key
         ident = {
             "v": CACHE_VERSION, "sha": engine.ckpt.sha256, "size": list(stack.size), "target": s.target_name,
             "baseline": s.baseline_name, "steps": s.steps, "tolerance": s.tolerance, "max_steps": s.max_steps,
-            "seed": s.seed,
+            "seed": s.seed, "method": getattr(engine, "method_params", {"name": "ig"}),
         }
         return hashlib.sha256(json.dumps(ident, sort_keys=True).encode()).hexdigest()[:24]
 

@@ -27,7 +27,20 @@ from avo_xai._progress import tqdm
 from avo_xai.attribution._frozen import FrozenStep
 from avo_xai.attribution._generic import GenericStep
 from avo_xai.attribution._heap import retained_heap
-from avo_xai.attribution.baselines import baseline_name, resolve_baseline
+from avo_xai.attribution.baselines import (
+    IMAGE_BASELINES,
+    baseline_name,
+    is_pair_baseline,
+    parse_baseline,
+    resolve_baseline,
+)
+from avo_xai.attribution.methods import (
+    FrameProblem,
+    IntegratedGradientsMethod,
+    method_name,
+    method_params,
+    resolve_method,
+)
 from avo_xai.attribution.result import AttributionResult, FrameAttribution
 from avo_xai.attribution.targets import resolve_target, target_name
 from avo_xai.errors import AvoXaiError, NumericalError
@@ -46,16 +59,19 @@ CPU_MAX_BATCH = 5
 class IGSettings:
     """What IG explains and how. ``target``: a name (:data:`~avo_xai.attribution.targets.TARGETS`)
     or a callable ``(xi (B, 6), T_star) -> (B,)``; ``baseline``: a name
-    (:data:`~avo_xai.attribution.baselines.BASELINES`), a tensor like the frame (network input
-    space of the project's models: RGB in [0, 1] minus 0.5) or a callable ``(frame, seed) ->
-    tensor``. Callables are named by their ``name`` attribute in results and cache keys; one
-    without a name is never cached."""
+    (:data:`~avo_xai.attribution.baselines.BASELINES`, or ``frame-K``), a motion baseline
+    (:class:`~avo_xai.attribution.baselines.FrameBaseline`), a tensor like the frame (network
+    input space of the project's models: RGB in [0, 1] minus 0.5) or a callable ``(frame, seed)
+    -> tensor``. Callables are named by their ``name`` attribute in results and cache keys; one
+    without a name is never cached. ``tolerance``: the steps double until both the completeness
+    error and the quadrature error (the result against the one of half the steps) are at most
+    this, or ``max_steps`` is reached."""
 
     target: str | Callable = "trans_norm"
     baseline: str | Callable | torch.Tensor = "black"
     steps: int = 50
     internal_batch: int | None = None  # None: as many steps as fit the memory budget
-    tolerance: float | None = None  # raise steps (doubling) until completeness <= tolerance
+    tolerance: float | None = None  # raise steps (doubling) until completeness and quadrature <= it
     max_steps: int = 400
     warn_above: float = 0.05  # completeness warning threshold
     compile: bool = False  # torch.compile of the frozen encoder (on CPUs no faster than eager
@@ -103,25 +119,43 @@ def memory_budget(device: torch.device) -> float:
     return MEMORY_BUDGET_BYTES
 
 
-class SequenceIG:
-    """Integrated gradients of one model over frames of one sequence.
+def _resolve_any_baseline(baseline):
+    """(per-image callable or None, motion baseline or None)."""
+    if isinstance(baseline, str) and baseline not in IMAGE_BASELINES:
+        baseline = parse_baseline(baseline)
+    if is_pair_baseline(baseline):
+        return None, baseline
+    return resolve_baseline(baseline), None
+
+
+class SequenceExplainer:
+    """Attributions of one model over frames of one sequence, by one method (IG by default).
 
     ``model`` is any :class:`~avo_xai.models.protocol.VOModel` on any device; ``checkpoint`` is
     what results record of it (a :class:`~avo_xai.models.checkpoint.Checkpoint` or a
     :class:`~avo_xai.models.protocol.ModelCard`: sha256, architecture, input size, target
-    covariance). A :class:`VONet` takes the frozen fast path; every other model the generic one.
+    covariance). ``method``: a name of :data:`~avo_xai.attribution.methods.METHODS` or a method
+    object. For IG a :class:`VONet` takes the frozen fast path, every other model the generic
+    one; other methods run on the generic explained function. ``labels(frame, size)``: the
+    segmentation ids of a frame, for methods that ablate categories.
     """
 
     def __init__(self, model: VOModel, checkpoint, settings: IGSettings = IGSettings(),
-                 name: str | None = None) -> None:
+                 name: str | None = None, method="ig", labels: Callable | None = None) -> None:
         self.model = model.eval()
         self.ckpt = checkpoint
         self.settings = settings
         self.name = name or checkpoint.arch
         self.device = device_of(self.model)
         self.target = resolve_target(settings.target, checkpoint.target_cov)
-        self.baseline = resolve_baseline(settings.baseline)
-        self.fast = isinstance(model, VONet)
+        self.baseline, self.pair_baseline = _resolve_any_baseline(settings.baseline)
+        self.method = resolve_method(method)
+        self.method_name = method_name(self.method)
+        self.method_params = method_params(self.method)
+        self.labels = labels
+        self.is_ig = isinstance(self.method, IntegratedGradientsMethod)
+        self._extras: dict = {}
+        self.fast = isinstance(model, VONet) and self.is_ig
         self.compiled = False
         budget = memory_budget(self.device)
         if self.fast:
@@ -158,13 +192,17 @@ class SequenceIG:
     def _inputs(self, stack: FrameStack, t: int) -> tuple[torch.Tensor, torch.Tensor]:
         """Frames t-1 and t, (1, 3, H, W) each, in the space attributions are taken in: the
         network input for the frozen path, RGB in [0, 1] for the generic one."""
+        k = t - stack.frames.start
         if self.fast:
-            pair = stack.pairs(t, t + 1).to(self.device)
+            pair = stack.pairs(k, k + 1).to(self.device)
             return pair[:, :3].contiguous(), pair[:, 3:].contiguous()
-        images = stack.images(t - 1, t + 1).to(self.device)
+        images = stack.images(k - 1, k + 1).to(self.device)
         return images[0:1], images[1:2]
 
     def _baselines(self, prev, cur, frame: int) -> tuple[torch.Tensor, torch.Tensor]:
+        if self.baseline is None:
+            raise AvoXaiError(f"baseline {self.pair_baseline.name} replaces the whole pair from the sequence; "
+                              "pass baselines= to attribute_frame, or use explain()")
         seed = self.settings.seed * 1000003 + 2 * frame
         if self.fast:
             return self.baseline(prev, seed), self.baseline(cur, seed + 1)
@@ -179,13 +217,54 @@ class SequenceIG:
             return self._value(self.step.stem_output(torch.cat([prev, cur], dim=1)), state, T_star)
         return torch.tensor(self.generic.value(prev, cur, state, reference, T_star))
 
+    def pair_baselines(self, stack: FrameStack, t: int) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """A motion baseline's two images for frame t in this engine's attribution space, or
+        None for per-image baselines (computed from the frames themselves)."""
+        if self.pair_baseline is None:
+            return None
+        bp, bc = self.pair_baseline.pair_images(stack, t)
+        if self.fast:  # the frozen path works in the network input space
+            bp, bc = self.model.preprocess(bp), self.model.preprocess(bc)
+        return bp.to(self.device), bc.to(self.device)
+
     def attribute_frame(self, prev: torch.Tensor, cur: torch.Tensor, state, frame: int,
                         T_star: torch.Tensor | None = None, steps: int | None = None,
-                        reference: torch.Tensor | None = None) -> FrameAttribution:
-        """IG of one frame: inputs (1, 3, H, W) each (network input for the project's models,
-        RGB in [0, 1] for others), the state before the step batch-first."""
+                        reference: torch.Tensor | None = None, baselines=None) -> FrameAttribution:
+        """One frame: inputs (1, 3, H, W) each (network input for the project's models under IG,
+        RGB in [0, 1] otherwise), the state before the step batch-first; ``baselines``: both
+        baseline images in the same space (default: the settings' per-image baseline)."""
         with retained_heap():  # no page faults on every step's activations
-            return self._attribute_frame(prev, cur, state, frame, T_star, steps, reference)
+            if not self.is_ig:
+                return self._attribute_method(prev, cur, state, frame, T_star, reference, baselines)
+            return self._attribute_frame(prev, cur, state, frame, T_star, steps, reference, baselines)
+
+    def _attribute_method(self, prev, cur, state, frame, T_star, reference, baselines) -> FrameAttribution:
+        """Any method of :mod:`~avo_xai.attribution.methods` on the generic explained function."""
+        t0 = time.perf_counter()
+        bp, bc = baselines if baselines is not None else self._baselines(prev, cur, frame)
+        f_x = self.generic.value(prev, cur, state, reference, T_star)
+        f_b = self.generic.value(bp, bc, state, reference, T_star)
+        labels = None
+        if self.labels is not None:
+            size = tuple(prev.shape[-2:])
+            labels = (np.asarray(self.labels(frame - 1, size)), np.asarray(self.labels(frame, size)))
+        problem = FrameProblem(forward=self.generic.forward_for(state), prev=prev, cur=cur, base_prev=bp, base_cur=bc,
+                               args=self.generic.args(state, reference, T_star), frame=frame,
+                               seed=self.settings.seed * 1000003 + 2 * frame, model=self.model, steps=self.settings.steps,
+                               internal_batch=self.settings.internal_batch or self.auto_batch, labels=labels)
+        a_prev, a_cur = self.method(problem)
+        a_prev, a_cur = a_prev.detach().cpu()[0], a_cur.detach().cpu()[0]
+        delta = (float(a_prev.double().sum() + a_cur.double().sum()) - (f_x - f_b)
+                 if getattr(self.method, "completeness", False) else float("nan"))
+        result = FrameAttribution(frame=frame, prev=a_prev.numpy().astype(np.float32),
+                                  cur=a_cur.numpy().astype(np.float32), f_input=f_x, f_baseline=f_b, delta=delta,
+                                  steps=self.settings.steps)
+        self._extras.update(problem.extras)
+        if not (np.isfinite(result.prev).all() and np.isfinite(result.cur).all()):
+            raise NumericalError(f"{self.name}: {self.method_name} attribution of frame {frame} holds NaN; try "
+                                 "another --baseline or target")
+        result.seconds = time.perf_counter() - t0
+        return result
 
     def _integrate(self, prev, cur, bp, bc, state, reference, T_star, steps, batch, z=None):
         if self.fast:
@@ -196,11 +275,11 @@ class SequenceIG:
         a_prev, a_cur = self.generic.attribute(prev, cur, bp, bc, state, reference, T_star, steps, batch)
         return torch.cat([a_prev, a_cur], dim=1)[0]
 
-    def _attribute_frame(self, prev, cur, state, frame, T_star, steps, reference) -> FrameAttribution:
+    def _attribute_frame(self, prev, cur, state, frame, T_star, steps, reference, baselines) -> FrameAttribution:
         s = self.settings
         steps = steps or s.steps
         t0 = time.perf_counter()
-        bp, bc = self._baselines(prev, cur, frame)
+        bp, bc = baselines if baselines is not None else self._baselines(prev, cur, frame)
         if self.fast:
             pair, base = torch.cat([prev, cur], dim=1), torch.cat([bp, bc], dim=1)
             z_x, z_b = self.step.stem_output(pair), self.step.stem_output(base)
@@ -210,8 +289,9 @@ class SequenceIG:
             f_x = self.generic.value(prev, cur, state, reference, T_star)
             f_b = self.generic.value(bp, bc, state, reference, T_star)
             z = None
-        batch = _divisor_at_most(steps, s.internal_batch or self.auto_batch)
+        previous = None
         while True:
+            batch = _divisor_at_most(steps, s.internal_batch or self.auto_batch)
             attr = self._integrate(prev, cur, bp, bc, state, reference, T_star, steps, batch, z).detach().cpu()
             delta = float(attr.double().sum()) - (f_x - f_b)
             result = FrameAttribution(frame=frame, prev=attr[:3].numpy().astype(np.float32),
@@ -220,10 +300,15 @@ class SequenceIG:
             if not (np.isfinite(result.prev).all() and np.isfinite(result.cur).all()):
                 raise NumericalError(f"{self.name}: attribution of frame {frame} holds NaN; try another "
                                      "--baseline or target")
-            if s.tolerance is None or result.completeness <= s.tolerance or steps >= s.max_steps:
+            if s.tolerance is None:
                 break
-            steps = min(2 * steps, s.max_steps)
-            batch = _divisor_at_most(steps, s.internal_batch or self.auto_batch)
+            if previous is not None:  # the quadrature error estimate: n against n/2 steps
+                result.quadrature_error = float((attr - previous).double().norm() / attr.double().norm().clamp_min(1e-30))
+                if (result.completeness <= s.tolerance and result.quadrature_error <= s.tolerance) or steps >= s.max_steps:
+                    break
+            elif steps >= s.max_steps:
+                break
+            previous, steps = attr, min(2 * steps, s.max_steps)
         result.seconds = time.perf_counter() - t0
         return result
 
@@ -250,7 +335,8 @@ class SequenceIG:
                                    seq=stack.sequence.seq, target=s.target_name or "custom",
                                    baseline=s.baseline_name or "custom", steps=s.steps,
                                    input_size=tuple(self.ckpt.input_size), context_seconds=context.seconds,
-                                   data=data_label)
+                                   data=data_label, method=self.method_name,
+                                   signed=bool(getattr(self.method, "signed", True)))
         with retained_heap():  # across frames too: each frame's first steps would fault again
             for t in tqdm(frames, desc=f"IG {self.name} seq {stack.sequence.seq}", unit="frame",
                           disable=not progress, leave=False):
@@ -262,17 +348,23 @@ class SequenceIG:
                     prev, cur = self._inputs(stack, t)
                     reference = context.reference_before(t)
                     fa = self.attribute_frame(prev, cur, state_to(context.state_before(t), self.device), t, t_star,
-                                              reference=None if reference is None else reference.to(self.device))
+                                              reference=None if reference is None else reference.to(self.device),
+                                              baselines=self.pair_baselines(stack, t))
                     if cache is not None:
                         cache.put(self, stack, fa, t_star)
                 result.frames.append(fa)
         result.seconds = time.perf_counter() - t0
+        result.extras = dict(self._extras)
         message = completeness_warning(self.name, result.frames, s.warn_above)
         if message:
             warnings.warn(message, stacklevel=2)
         return result
 
 
+
+
+#: the engine of integrated gradients (the default method of :class:`SequenceExplainer`)
+SequenceIG = SequenceExplainer
 
 
 def completeness_warning(name: str, frames: list[FrameAttribution], warn_above: float) -> str | None:

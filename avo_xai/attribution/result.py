@@ -28,21 +28,33 @@ class FrameAttribution:
     delta: float  # sum(attr) - (F(x) - F(baseline)), the convergence delta
     steps: int
     seconds: float = 0.0
+    quadrature_error: float = float("nan")  # rel. L2 of the n- against the n/2-step result, where
+    # --tolerance asked for it (NaN: not estimated)
 
     @property
     def completeness(self) -> float:
-        """|sum(attr) - (F(x) - F(b))| / |F(x) - F(b)| (0 is exact)."""
+        """|sum(attr) - (F(x) - F(b))| / |F(x) - F(b)| (0 is exact; NaN for methods without the
+        completeness property)."""
         return abs(self.delta) / max(abs(self.f_input - self.f_baseline), 1e-30)
 
+    @property
+    def covered_share(self) -> float:
+        """(F(x) - F(baseline)) / F(x): the share of the output that the attribution explains
+        (the rest is what the baseline pair already gives, mostly the recurrent state's part)."""
+        return (self.f_input - self.f_baseline) / self.f_input if self.f_input != 0 else float("nan")
+
     def saliency(self, which: str = "combined") -> np.ndarray:
-        """(H, W) magnitude map: sum over colour channels of |attribution|."""
+        """(H, W) magnitude map: sum over colour channels of |attribution|; ``signed``: the sum
+        over channels and both frames with signs kept (evidence for more or for less output)."""
+        if which == "signed":
+            return self.prev.sum(0) + self.cur.sum(0)
         if which == "prev":
             return np.abs(self.prev).sum(0)
         if which == "cur":
             return np.abs(self.cur).sum(0)
         if which == "combined":
             return np.abs(self.prev).sum(0) + np.abs(self.cur).sum(0)
-        raise ValueError(f"which must be prev, cur or combined, not {which!r}")
+        raise ValueError(f"which must be prev, cur, combined or signed, not {which!r}")
 
     def save(self, path: Path) -> None:
         # float16 relative to the frame's largest value keeps 3 digits without underflow
@@ -50,7 +62,7 @@ class FrameAttribution:
         np.savez_compressed(path, prev=(self.prev / scale).astype(np.float16),
                             cur=(self.cur / scale).astype(np.float16), scale=np.float64(scale),
                             scalars=np.array([self.frame, self.f_input, self.f_baseline, self.delta,
-                                              self.steps, self.seconds], np.float64))
+                                              self.steps, self.seconds, self.quadrature_error], np.float64))
 
     @classmethod
     def load(cls, path: Path) -> FrameAttribution:
@@ -64,11 +76,12 @@ class FrameAttribution:
         except (OSError, ValueError, KeyError, TypeError, EOFError, zipfile.BadZipFile) as err:
             raise ResultError(f"{path} is not a readable attribution frame ({type(err).__name__}); delete it "
                               "and rerun avo-xai saliency") from None
-        if s.shape != (6,) or prev.shape != cur.shape or prev.ndim != 3:
+        if s.shape not in ((6,), (7,)) or prev.shape != cur.shape or prev.ndim != 3:
             raise ResultError(f"{path} is not an attribution frame of avo-xai (scalars {s.shape}, maps "
                               f"{prev.shape} and {cur.shape}); delete it and rerun avo-xai saliency")
         return cls(frame=int(s[0]), prev=prev, cur=cur, f_input=float(s[1]), f_baseline=float(s[2]),
-                   delta=float(s[3]), steps=int(s[4]), seconds=float(s[5]))
+                   delta=float(s[3]), steps=int(s[4]), seconds=float(s[5]),
+                   quadrature_error=float(s[6]) if len(s) > 6 else float("nan"))
 
 
 @dataclass
@@ -87,6 +100,9 @@ class AttributionResult:
     context_seconds: float = 0.0
     seconds: float = 0.0
     data: str = ""
+    method: str = "ig"
+    signed: bool = True  # whether the maps' signs carry meaning (evidence for more or less output)
+    extras: dict = field(default_factory=dict)  # what a method reports beside its maps (AVO's gamma)
 
     def __len__(self) -> int:
         return len(self.frames)
@@ -98,9 +114,10 @@ class AttributionResult:
         raise KeyError(t)
 
     def completeness_table(self) -> pd.DataFrame:
-        return pd.DataFrame([{"model": self.model, "frame": f.frame, "F(x)": f.f_input,
+        return pd.DataFrame([{"model": self.model, "method": self.method, "frame": f.frame, "F(x)": f.f_input,
                               "F(baseline)": f.f_baseline, "sum(attr)": f.f_input - f.f_baseline + f.delta,
-                              "completeness": f.completeness, "steps": f.steps, "seconds": f.seconds}
+                              "covered_share": f.covered_share, "completeness": f.completeness,
+                              "quadrature_error": f.quadrature_error, "steps": f.steps, "seconds": f.seconds}
                              for f in self.frames])
 
     def saliency_stack(self, which: str = "combined") -> np.ndarray:
@@ -143,7 +160,7 @@ class AttributionResult:
 
     def _repr_html_(self) -> str:
         c = np.array([f.completeness for f in self.frames]) if self.frames else np.zeros(1)
-        return (f"<b>AttributionResult</b> {self.model} ({self.arch}) sequence {self.seq}, "
+        return (f"<b>AttributionResult</b> {self.model} ({self.arch}, {self.method}) sequence {self.seq}, "
                 f"{len(self.frames)} frames, target <code>{self.target}</code>, baseline "
                 f"<code>{self.baseline}</code>, {self.steps} steps; completeness median {np.median(c):.3g}, "
                 f"max {c.max():.3g}; {self.seconds:.1f} s")
