@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from avo_xai.analyses.intervals import FrameStatistic, entropy_bits, frame_differences, mean, model_intervals
 from avo_xai.attribution.result import AttributionResult
 
 COLUMNS = ["model", "frame", "category", "mass", "share", "area_share", "density"]
@@ -28,9 +29,37 @@ class ConsistencyResult:
         idx = self.table.groupby(["model", "frame"], sort=False)["share"].idxmax()
         return self.table.loc[idx, ["model", "frame", "category", "share"]].reset_index(drop=True)
 
-    def summary(self) -> pd.DataFrame:
+    def frame_table(self) -> pd.DataFrame:
+        """Per (model, frame), frames in order: the top category, ``switch`` (1 where it differs
+        from the model's previous frame, NaN on its first frame) and one 0/1 column
+        ``top_<category>`` per category any model has on top: the rows the intervals resample."""
+        top = self.top()
+        order = list(dict.fromkeys(top["model"]))
+        top = top.sort_values("frame", kind="stable")
+        cats = list(dict.fromkeys(top["category"]))
+        parts = []
+        for model in order:
+            g = top[top["model"] == model].reset_index(drop=True)
+            c = g["category"].to_numpy()
+            switch = np.r_[np.nan, (c[1:] != c[:-1]).astype(float)] if len(c) else np.array([])
+            ind = {f"top_{k}": (c == k).astype(float) for k in cats}
+            parts.append(pd.DataFrame({"model": model, "frame": g["frame"].to_numpy(), "category": c,
+                                       "switch": switch, **ind}))
+        cols = ["model", "frame", "category", "switch", *(f"top_{k}" for k in cats)]
+        return pd.concat(parts, ignore_index=True) if parts else pd.DataFrame(columns=cols)
+
+    def _statistics(self, frames: pd.DataFrame) -> dict[str, FrameStatistic]:
+        cols = tuple(c for c in frames.columns if c.startswith("top_"))
+        return {"switch_rate": FrameStatistic(("switch",), mean), "entropy_bits": FrameStatistic(cols, entropy_bits)}
+
+    def summary(self, **bootstrap) -> pd.DataFrame:
         """Per model: top-category switches, the dominant category and its share of frames,
-        entropy (bits) of the top-category distribution."""
+        entropy (bits) of the top-category distribution; ``ci_low``/``ci_high`` (switch rate) and
+        ``entropy_ci_low``/``entropy_ci_high`` are block-bootstrap intervals over frames
+        (``bootstrap``: arguments of :func:`~avo_xai.analyses.intervals.block_bootstrap`). The
+        plug-in entropy of a resample is biased low, and so is its percentile interval."""
+        frames = self.frame_table()
+        ci = model_intervals(frames, self._statistics(frames), **bootstrap).set_index(["model", "statistic"])
         rows = []
         for model, g in self.top().groupby("model", sort=False):
             cats = g.sort_values("frame")["category"].to_numpy()
@@ -39,9 +68,20 @@ class ConsistencyResult:
             rows.append({"model": model, "frames": len(cats),
                          "switches": int((cats[1:] != cats[:-1]).sum()),
                          "switch_rate": float((cats[1:] != cats[:-1]).mean()) if len(cats) > 1 else 0.0,
+                         "ci_low": ci.loc[(model, "switch_rate"), "ci_low"],
+                         "ci_high": ci.loc[(model, "switch_rate"), "ci_high"],
                          "dominant": counts.index[0], "dominant_share": float(p[0]),
-                         "entropy_bits": float(-(p * np.log2(p)).sum())})
+                         "entropy_bits": float(-(p * np.log2(p)).sum()) + 0.0,  # + 0.0: no -0 for one category
+                         "entropy_ci_low": ci.loc[(model, "entropy_bits"), "ci_low"],
+                         "entropy_ci_high": ci.loc[(model, "entropy_bits"), "ci_high"]})
         return pd.DataFrame(rows)
+
+    def differences(self, **bootstrap) -> pd.DataFrame:
+        """Paired differences (model_a minus model_b, the same frame blocks for both) of switch
+        rate and entropy between every pair of models; the columns of
+        :data:`~avo_xai.analyses.intervals.DIFFERENCE_COLUMNS`."""
+        frames = self.frame_table()
+        return frame_differences(frames, self._statistics(frames), **bootstrap)
 
     def _repr_html_(self) -> str:
         return f"<b>ConsistencyResult</b> sequence {self.seq}" + self.summary().to_html(
@@ -86,11 +126,12 @@ def run_consistency(results: dict[str, AttributionResult], segmentation, seq: st
 
 
 def write_consistency(result: ConsistencyResult, run, out, source, segmentation) -> Path:
-    """consistency.csv, top.csv, summary.csv, category means, moving share, timeline, report."""
+    """consistency.csv, top.csv, summary.csv, differences.csv, category means, moving share (summary and
+    differences), timeline, report."""
     import json
 
     from avo_xai._fs import atomic_dir
-    from avo_xai.analyses.moving import moving_share, moving_summary
+    from avo_xai.analyses.moving import moving_differences, moving_share, moving_summary
     from avo_xai.report.html import figure_to_png, render_report
     from avo_xai.report.sections import figures, sections
     from avo_xai.results import build_manifest, checkpoint_record, write_manifest
@@ -99,6 +140,7 @@ def write_consistency(result: ConsistencyResult, run, out, source, segmentation)
         result.table.to_csv(tmp / "consistency.csv", index=False)
         result.top().to_csv(tmp / "top.csv", index=False)
         result.summary().to_csv(tmp / "summary.csv", index=False)
+        result.differences().to_csv(tmp / "differences.csv", index=False)
         means = result.table.groupby(["model", "category"], sort=False)[["share", "area_share", "density"]].mean()
         means.reset_index().sort_values(["model", "share"], ascending=[True, False]).to_csv(
             tmp / "category_means.csv", index=False)
@@ -106,6 +148,7 @@ def write_consistency(result: ConsistencyResult, run, out, source, segmentation)
         per_frame = pd.concat([moving_share(r, segmentation.moving) for r in run.results.values()], ignore_index=True)
         per_frame.to_csv(tmp / "moving_share.csv", index=False)
         moving_summary(per_frame).to_csv(tmp / "moving_share_summary.csv", index=False)
+        moving_differences(per_frame).to_csv(tmp / "moving_share_differences.csv", index=False)
         params = {"seq": result.seq, "frames": f"{run.frames.start}:{run.frames.stop}", **run.settings.to_dict()}
         write_manifest(tmp, build_manifest(
             "consistency", params, checkpoints={n: checkpoint_record(c) for n, c in run.checkpoints.items()},

@@ -11,6 +11,7 @@ import numpy as np
 import pandas as pd
 import torch
 
+from avo_xai.analyses.intervals import FrameStatistic, frame_differences, mean, model_intervals, std
 from avo_xai.data.kitti import KittiSequence
 from avo_xai.errors import AvoXaiError
 from avo_xai.geometry import se3_exp, se3_inverse, targets_from_poses
@@ -33,9 +34,13 @@ class LossTrace:
     backend: str = "torch"
     checkpoints: dict[str, Checkpoint] = field(default_factory=dict)
 
-    def fluctuation(self) -> pd.DataFrame:
+    def fluctuation(self, **bootstrap) -> pd.DataFrame:
         """Per model: mean and std of the loss, its largest frame-to-frame jump, mean errors and
-        the share of the loss on each axis."""
+        the share of the loss on each axis; ``<statistic>_ci_low``/``_ci_high`` are block-bootstrap
+        intervals over frames of the statistics in :data:`FLUCTUATION` (``bootstrap``: arguments
+        of :func:`~avo_xai.analyses.intervals.block_bootstrap`). The largest jump has none: the
+        bootstrap does not hold for a maximum."""
+        ci = model_intervals(self.table, FLUCTUATION, **bootstrap).set_index(["model", "statistic"])
         rows = []
         for model, g in self.table.groupby("model", sort=False):
             loss = g["loss"].to_numpy()
@@ -43,8 +48,16 @@ class LossTrace:
                          "max_jump": float(np.abs(np.diff(loss)).max()) if len(loss) > 1 else 0.0,
                          "mean_t_err_m": float(g["t_err"].mean()), "mean_r_err_deg": float(g["r_err"].mean()),
                          **{f"share_{axis}": float(g[f"loss_{axis}"].sum() / loss.sum()) if loss.sum() else 0.0
-                            for axis in AXES}})
+                            for axis in AXES},
+                         **{f"{name}_{bound}": ci.loc[(model, name), bound]
+                            for name in FLUCTUATION for bound in ("ci_low", "ci_high")}})
         return pd.DataFrame(rows)
+
+    def fluctuation_differences(self, **bootstrap) -> pd.DataFrame:
+        """Paired differences (model_a minus model_b, the same frame blocks for both) of the
+        :data:`FLUCTUATION` statistics between every pair of models; the columns of
+        :data:`~avo_xai.analyses.intervals.DIFFERENCE_COLUMNS`."""
+        return frame_differences(self.table, FLUCTUATION, **bootstrap)
 
     def _repr_html_(self) -> str:
         return f"<b>LossTrace</b> sequence {self.seq} frames {self.frames.start}:{self.frames.stop}" + \
@@ -53,6 +66,11 @@ class LossTrace:
 
 #: the axes of xi, translation first; ``loss_<axis>`` columns split the loss among them
 AXES = ("x", "y", "z", "rx", "ry", "rz")
+
+#: the fluctuation statistics that get intervals and paired differences, over loss.csv's columns
+FLUCTUATION = {"mean_loss": FrameStatistic(("loss",), mean), "std_loss": FrameStatistic(("loss",), std),
+               "mean_t_err_m": FrameStatistic(("t_err",), mean),
+               "mean_r_err_deg": FrameStatistic(("r_err",), mean)}
 
 
 def per_frame_errors(xi: np.ndarray, T_star: np.ndarray, target_cov: np.ndarray) -> pd.DataFrame:
@@ -104,7 +122,8 @@ def run_loss_trace(models: dict[str, tuple[VONet, Checkpoint]], sequence: KittiS
 
 
 def write_loss_trace(trace: LossTrace, out, source) -> Path:
-    """loss.csv, moving_area.csv, fluctuation.csv, loss_trace.png, manifest and report."""
+    """loss.csv, moving_area.csv, fluctuation.csv, fluctuation_differences.csv, loss_trace.png, manifest
+    and report."""
     from avo_xai._fs import atomic_dir
     from avo_xai.report.html import figure_to_png, render_report
     from avo_xai.report.sections import figures, sections
@@ -115,6 +134,7 @@ def write_loss_trace(trace: LossTrace, out, source) -> Path:
         if trace.moving_area is not None:
             trace.moving_area.rename_axis("frame").reset_index().to_csv(tmp / "moving_area.csv", index=False)
         trace.fluctuation().to_csv(tmp / "fluctuation.csv", index=False)
+        trace.fluctuation_differences().to_csv(tmp / "fluctuation_differences.csv", index=False)
         params = {"seq": trace.seq, "frames": f"{trace.frames.start}:{trace.frames.stop}", "backend": trace.backend}
         write_manifest(tmp, build_manifest(
             "loss", params, checkpoints={n: checkpoint_record(c) for n, c in trace.checkpoints.items()},

@@ -13,6 +13,7 @@ from collections.abc import Callable
 import numpy as np
 import pandas as pd
 
+from avo_xai.analyses.intervals import FrameStatistic, frame_differences, model_intervals, ratio_of_means
 from avo_xai.attribution.result import AttributionResult
 
 MaskFn = Callable[[int, tuple[int, int]], np.ndarray]  # (frame, size) -> bool mask
@@ -35,16 +36,37 @@ def moving_share(result: AttributionResult, moving: MaskFn) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
-def moving_summary(table: pd.DataFrame) -> pd.DataFrame:
+def share_to_area_ratio(share: np.ndarray, area: np.ndarray) -> np.ndarray:
+    """Batched (resamples x frames) mean share over mean area, both over the frames with moving
+    objects in view (frames without them have area 0 and drop out of both sums)."""
+    return ratio_of_means(np.where(area > 0, share, 0.0), area)
+
+
+#: the statistic behind ``share_to_area_ratio``, for intervals and paired differences
+RATIO = {"share_to_area_ratio": FrameStatistic(("moving_share", "moving_area"), share_to_area_ratio)}
+
+
+def moving_summary(table: pd.DataFrame, **bootstrap) -> pd.DataFrame:
     """Per model over the frames with moving objects in view: mean share, mean area and their
     ratio, "attribution on moving objects relative to their area" (1: no preference, < 1: the
-    model looks at them less than their area would suggest)."""
+    model looks at them less than their area would suggest), with ``ci_low`` and ``ci_high``,
+    the ratio's block-bootstrap interval over frames (``bootstrap``: arguments of
+    :func:`~avo_xai.analyses.intervals.block_bootstrap`)."""
     rows = []
+    ci = model_intervals(table, RATIO, **bootstrap).set_index("model")
     for model, g in table.groupby("model", sort=False):
         seen = g[g["moving_area"] > 0]
         share = float(seen["moving_share"].mean()) if len(seen) else np.nan
         area = float(seen["moving_area"].mean()) if len(seen) else np.nan
         rows.append({"model": model, "frames": len(g), "frames_with_moving_objects": len(seen),
                      "mean_share": share, "mean_area": area,
-                     "share_to_area_ratio": share / area if len(seen) and area > 0 else np.nan})
+                     "share_to_area_ratio": share / area if len(seen) and area > 0 else np.nan,
+                     "ci_low": ci.loc[model, "ci_low"], "ci_high": ci.loc[model, "ci_high"]})
     return pd.DataFrame(rows)
+
+
+def moving_differences(table: pd.DataFrame, **bootstrap) -> pd.DataFrame:
+    """Paired differences of ``share_to_area_ratio`` between every pair of models (model_a
+    minus model_b over the frames both have, the same frame blocks for both), with interval
+    and ``significant``; the columns of :data:`~avo_xai.analyses.intervals.DIFFERENCE_COLUMNS`."""
+    return frame_differences(table, RATIO, **bootstrap)

@@ -57,6 +57,14 @@ def echo_moving_share(folder) -> None:
         click.echo("moving-object share: no moving-object masks for this data")
         return
     for _, r in pd.read_csv(path).iterrows():
+        ci = (f" [95 % CI {r['ci_low']:.2f}, {r['ci_high']:.2f}]"
+              if pd.notna(r.get("ci_low")) and pd.notna(r.get("ci_high")) else "")
         click.echo(f"{r['model']}: attribution on moving objects {100 * r['mean_share']:.1f}% against "
-                   f"{100 * r['mean_area']:.1f}% of the area (ratio {r['share_to_area_ratio']:.2f}, "
+                   f"{100 * r['mean_area']:.1f}% of the area (ratio {r['share_to_area_ratio']:.2f}{ci}, "
                    f"{int(r['frames_with_moving_objects'])} frames with moving objects)")
+    diffs = folder / "moving_share_differences.csv"
+    if diffs.is_file():
+        from avo_xai.report.sections import difference_sentence
+
+        for _, r in pd.read_csv(diffs).drop(columns="statistic", errors="ignore").iterrows():
+            click.echo(f"ratio {difference_sentence(r)}")
