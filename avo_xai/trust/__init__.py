@@ -1,0 +1,1 @@
+"""Trust checks: is a saliency map faithful to the model?"""

@@ -1,0 +1,267 @@
+"""Sanity checks by model-parameter randomisation (Adebayo et al., "Sanity Checks for Saliency
+Maps", NeurIPS 2018).
+
+A saliency method that explains the *model* must give different maps once the model's learned
+weights are destroyed. The cascading check re-initialises the network from the output down to
+the input, one stage more each time, and compares every stage's maps with the trained model's:
+Spearman rank correlation and SSIM per frame. Maps that barely change are explaining the input
+(edges, intensity), not the network, and the check flags them.
+
+The explained quantity is a callable ``explain(model) -> (N, H, W) maps``, so any method and any
+torch model can be checked; :func:`ig_explainer` builds one on the project's integrated gradients.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import pandas as pd
+import torch
+from scipy.stats import spearmanr
+from skimage.metrics import structural_similarity
+from torch import nn
+
+from avo_xai.errors import AvoXaiError
+
+#: A cascade stage: its name and the modules it re-initialises.
+Stage = tuple[str, list[nn.Module]]
+Explain = Callable[[nn.Module], np.ndarray]
+
+#: Mean Spearman correlation at full randomisation above which a method is flagged (see
+#: :meth:`SanityResult.flagged`).
+DEFAULT_FLAG_THRESHOLD = 0.5
+VARIANTS = ("cascading", "independent")
+
+
+# -- stages ------------------------------------------------------------------------------------
+
+def cascade_stages(model: nn.Module) -> list[Stage]:
+    """The stages of a cascade, from the output down to the input.
+
+    For a :class:`~avo_xai.models.vonet.VONet`: ``head``, ``lstm``, ``attention`` (AVO only), then
+    the encoder blocks from the last to ``conv1``, by the encoder's own child names. For any other
+    module this is a heuristic: every leaf module that holds parameters, in reverse registration
+    order (registration usually follows the forward pass, but need not; parameters held by
+    non-leaf modules are in no stage). Pass your own list of ``(name, [modules])`` where it
+    does not fit."""
+    from avo_xai.models.vonet import VONet
+
+    if not isinstance(model, nn.Module):
+        raise AvoXaiError(f"sanity checks need a torch module (torch.nn.Module), not {type(model).__name__}; "
+                          "pass the network itself, not a wrapper or a checkpoint")
+    if isinstance(model, VONet):
+        stages: list[Stage] = [("head", [model.head]), ("lstm", [model.lstm])]
+        if model.attention is not None:
+            stages.append(("attention", [model.attention]))
+        stages += [(name, [block]) for name, block in reversed(list(model.encoder.named_children()))]
+        return stages
+    leaves = [(name, m) for name, m in model.named_modules()
+              if not any(True for _ in m.children()) and any(True for _ in m.parameters(recurse=False))]
+    if not leaves:
+        raise AvoXaiError(f"{type(model).__name__} has no parameterised layers to randomise; pass stages "
+                          "explicitly or check the model")
+    return [(name or type(m).__name__, [m]) for name, m in reversed(leaves)]
+
+
+def _stage_seed(seed: int, index: int) -> int:
+    """A seed per (seed, stage): a stage gets the same random weights in every copy."""
+    return int(np.random.SeedSequence([int(seed), int(index)]).generate_state(1)[0])
+
+
+@torch.no_grad()
+def _reinitialise(module: nn.Module) -> None:
+    """``reset_parameters`` of every submodule that has it (BatchNorm: running statistics too);
+    the direct parameters of the others drawn from a normal with the parameter's own
+    root-mean-square as standard deviation (the scale is kept, the learned values are not)."""
+    for sub in module.modules():
+        reset = getattr(sub, "reset_parameters", None)
+        if callable(reset):
+            reset()
+            continue
+        for p in sub.parameters(recurse=False):
+            rms = float(p.detach().float().pow(2).mean().sqrt()) if p.numel() else 0.0
+            p.normal_(0.0, rms)
+
+
+def _qualified_names(model: nn.Module, stages: Sequence[Stage]) -> list[list[str]]:
+    names = {id(m): n for n, m in model.named_modules()}
+    out = []
+    for name, modules in stages:
+        found = []
+        for m in modules:
+            if id(m) not in names:
+                raise AvoXaiError(f"stage {name!r} holds a {type(m).__name__} that is not part of the model; "
+                                  "build the stages from this model (cascade_stages(model))")
+            found.append(names[id(m)])
+        out.append(found)
+    return out
+
+
+def randomised(model: nn.Module, stages: Sequence[Stage], upto: int, seed: int,
+               independent: bool = False) -> nn.Module:
+    """A deep copy of ``model`` with stages ``0..upto`` re-initialised (``independent``: stage
+    ``upto`` only); the original is never touched.
+
+    Re-initialisation is :func:`_reinitialise` under a seed derived from ``seed`` and the stage
+    index, so a copy is deterministic and a stage's random weights are the same whichever
+    ``upto`` or variant asked for them."""
+    if not isinstance(model, nn.Module):
+        raise AvoXaiError(f"sanity checks need a torch module (torch.nn.Module), not {type(model).__name__}")
+    if not 0 <= upto < len(stages):
+        raise AvoXaiError(f"stage index {upto} is out of range for {len(stages)} stages; use 0..{len(stages) - 1}")
+    names = _qualified_names(model, stages)
+    out = copy.deepcopy(model)
+    devices = sorted({p.device.index or 0 for p in out.parameters() if p.is_cuda})
+    for k in ([upto] if independent else range(upto + 1)):
+        with torch.random.fork_rng(devices=devices):
+            torch.manual_seed(_stage_seed(seed, k))
+            for name in names[k]:
+                _reinitialise(out.get_submodule(name))
+    return out
+
+
+# -- comparing maps ----------------------------------------------------------------------------
+
+def unit_range(m: np.ndarray) -> np.ndarray:
+    """Min-max normalisation to [0, 1] (a constant map becomes zeros)."""
+    m = np.asarray(m, np.float64)
+    lo, span = float(m.min()), float(np.ptp(m))
+    return (m - lo) / span if span > 0 else np.zeros_like(m)
+
+
+def rank_correlation(a: np.ndarray, b: np.ndarray) -> float:
+    """Spearman rank correlation of two maps over all pixels; a constant map has no ranking to
+    keep, so its correlation with anything is taken as 0."""
+    a, b = np.ravel(a), np.ravel(b)
+    if np.ptp(a) == 0 or np.ptp(b) == 0:
+        return 0.0
+    return float(spearmanr(a, b)[0])
+
+
+def map_ssim(a: np.ndarray, b: np.ndarray) -> float:
+    """SSIM of two maps, each min-max normalised to [0, 1] (data range 1, 7 x 7 uniform window,
+    smaller for maps under 7 pixels a side)."""
+    side = min(a.shape)
+    if side < 3:
+        raise AvoXaiError(f"maps of shape {a.shape} are too small for SSIM; explain at 3 x 3 pixels or more")
+    win = min(7, side if side % 2 else side - 1)
+    return float(structural_similarity(unit_range(a), unit_range(b), data_range=1.0, win_size=win))
+
+
+def _maps(explain: Explain, model: nn.Module, what: str, like: np.ndarray | None = None) -> np.ndarray:
+    maps = np.asarray(explain(model), dtype=np.float64)
+    if maps.ndim != 3:
+        raise AvoXaiError(f"explain returned an array of shape {maps.shape} for the {what} model; it must "
+                          "return (N, H, W) maps, one per frame")
+    if like is not None and maps.shape != like.shape:
+        raise AvoXaiError(f"explain returned maps of shape {maps.shape} for the {what} model but {like.shape} "
+                          "for the trained one; explain the same frames at the same size every time")
+    if not np.isfinite(maps).all():
+        raise AvoXaiError(f"explain returned NaN or infinite maps for the {what} model; check the method's "
+                          "settings (baseline, target)")
+    return maps
+
+
+# -- the check ---------------------------------------------------------------------------------
+
+@dataclass
+class SanityResult:
+    """Per frame and stage, how much the randomised model's maps still look like the trained
+    model's. ``table``: stage_index, stage, frame, spearman, ssim; stage k is the model with
+    stages 0..k re-initialised (``variant`` "cascading") or stage k only ("independent")."""
+
+    table: pd.DataFrame
+    stages: list[str]
+    variant: str = "cascading"
+    seconds: float = 0.0
+    trained_maps: np.ndarray | None = field(default=None, repr=False)
+    stage_maps: list[np.ndarray] | None = field(default=None, repr=False)
+
+    def summary(self) -> pd.DataFrame:
+        """Per stage: mean and sample sd over frames of spearman and ssim, in stage order."""
+        g = self.table.groupby(["stage_index", "stage"], sort=True)[["spearman", "ssim"]]
+        out = g.agg(["mean", "std"])
+        out.columns = [f"{metric}_{stat.replace('std', 'sd')}" for metric, stat in out.columns]
+        return out.reset_index()
+
+    def flagged(self, threshold: float = DEFAULT_FLAG_THRESHOLD) -> bool:
+        """Whether the maps barely change at full randomisation: the mean Spearman correlation of
+        the last cascade stage (every stage re-initialised) is above ``threshold``.
+
+        A map that ignores the model keeps a correlation near 1 however the weights change, and a
+        method that does depend on them falls well below; 0.5 is the point past which most of a
+        map's ranking survives the loss of everything the network learned. It stays above 0
+        because a gradient times input method such as integrated gradients carries the input's own
+        structure into the maps of any network, random or not."""
+        if self.variant != "cascading":
+            raise AvoXaiError("flagged() judges full randomisation, which only the cascading variant reaches; "
+                              "rerun cascading_randomisation with independent=False")
+        last = self.table[self.table["stage_index"] == len(self.stages) - 1]
+        return bool(last["spearman"].mean() > threshold)
+
+    def to_frame(self, model: str, method: str) -> pd.DataFrame:
+        """Rows for trust.csv: model, method, check, metric (spearman or ssim), stage, value (the
+        mean over frames), in stage order."""
+        s = self.summary()
+        check = f"{self.variant}_randomisation"
+        rows = [{"model": model, "method": method, "check": check, "metric": metric, "stage": r["stage"],
+                 "value": float(r[f"{metric}_mean"])}
+                for metric in ("spearman", "ssim") for _, r in s.iterrows()]
+        return pd.DataFrame(rows, columns=["model", "method", "check", "metric", "stage", "value"])
+
+
+def cascading_randomisation(model: nn.Module, explain: Explain, stages: Sequence[Stage] | None = None,
+                            seed: int = 0, independent: bool = False, keep_maps: bool = True) -> SanityResult:
+    """Adebayo et al.'s model-parameter randomisation test.
+
+    ``explain(model)`` returns the (N, H, W) saliency maps of N frames for a given model (for
+    example |A| summed over channels and both images). The trained maps are computed once; then,
+    for each stage k of ``stages`` (default :func:`cascade_stages`), the maps of the model with
+    stages 0..k re-initialised (``independent``: stage k only), compared per frame with the
+    trained ones by Spearman rank correlation (:func:`rank_correlation`) and by SSIM of the maps
+    each min-max normalised to [0, 1] (:func:`map_ssim`). Maps are compared as ``explain`` gives
+    them: return magnitudes for the |A| variant of the test."""
+    t0 = time.perf_counter()
+    stages = list(cascade_stages(model) if stages is None else stages)
+    if not stages:
+        raise AvoXaiError("no stages to randomise; pass a non-empty list of (name, [modules])")
+    trained = _maps(explain, model, "trained")
+    flat = [k for k, m in enumerate(trained) if np.ptp(m) == 0]
+    if flat:
+        raise AvoXaiError(f"the trained model's map of frame {flat[0]} is constant, so there is nothing to "
+                          "compare; check the method and the frames explained")
+    rows, kept = [], []
+    for k, (name, _modules) in enumerate(stages):
+        maps = _maps(explain, randomised(model, stages, k, seed, independent), f"randomised ({name})", trained)
+        for f in range(len(trained)):
+            rows.append({"stage_index": k, "stage": name, "frame": f,
+                         "spearman": rank_correlation(trained[f], maps[f]), "ssim": map_ssim(trained[f], maps[f])})
+        if keep_maps:
+            kept.append(maps.astype(np.float32))
+    return SanityResult(table=pd.DataFrame(rows), stages=[name for name, _ in stages],
+                        variant=VARIANTS[int(independent)], seconds=time.perf_counter() - t0,
+                        trained_maps=trained.astype(np.float32) if keep_maps else None,
+                        stage_maps=kept if keep_maps else None)
+
+
+def ig_explainer(checkpoint, stack, frames: range, settings=None, which: str = "combined") -> Explain:
+    """``explain`` for integrated gradients (:class:`~avo_xai.attribution.engine.SequenceIG`):
+    the (N, H, W) magnitude maps ``which`` ("prev", "cur", "combined") of ``frames``.
+
+    Randomised copies are recorded under the trained ``checkpoint`` (same sha256), so the cache
+    is never used; completeness warnings are off (a random network's IG is not what is judged)."""
+    from avo_xai.attribution.engine import IGSettings, SequenceIG
+
+    base = settings or IGSettings()
+    quiet = IGSettings(**{**{k: getattr(base, k) for k in base.__dataclass_fields__}, "warn_above": math.inf})
+
+    def explain(model: nn.Module) -> np.ndarray:
+        ig = SequenceIG(model, checkpoint, quiet, name=getattr(checkpoint, "arch", None))
+        return ig.explain(stack, frames, progress=False, cache=None).saliency_stack(which)
+
+    return explain
