@@ -11,13 +11,13 @@ import numpy as np
 import torch
 
 from avo_xai.attribution.cache import AttributionCache
-from avo_xai.attribution.engine import IGSettings, SequenceIG
+from avo_xai.attribution.engine import IGSettings, SequenceExplainer
 from avo_xai.attribution.result import AttributionResult
 from avo_xai.data.kitti import KittiSequence
 from avo_xai.inference.frames import FrameStack
 from avo_xai.models.checkpoint import Checkpoint
 from avo_xai.models.vonet import VONet
-from avo_xai.viz.overlay import red_overlay, shared_clip, side_by_side, to_native
+from avo_xai.viz.overlay import red_overlay, shared_clip, side_by_side, signed_overlay, to_native
 
 CLIP_PERCENTILE = 99.0
 
@@ -42,19 +42,21 @@ class SaliencyRun:
     def clip(self, which: str = "combined", percentile: float = CLIP_PERCENTILE) -> float:
         """One percentile clip over every frame of every model (maps at native resolution are
         upsampled copies, so the input-size maps give the same percentile)."""
-        return shared_clip([r.saliency_stack(which) for r in self.results.values()], percentile)
+        return shared_clip([np.abs(r.saliency_stack(which)) for r in self.results.values()], percentile)
 
     def overlay(self, model: str, frame: int, clip: float, which: str = "combined") -> np.ndarray:
         rgb = self.sequence.load_rgb(frame)
-        return red_overlay(rgb, self.results[model].frame(frame).saliency(which), clip)
+        draw = signed_overlay if which == "signed" else red_overlay
+        return draw(rgb, self.results[model].frame(frame).saliency(which), clip)
 
     def panel(self, frame: int, clip: float, which: str = "combined") -> np.ndarray:
         """Side-by-side overlays of all models for one frame, on the frame itself."""
         rgb = self.sequence.load_rgb(frame)
         tiles = [(f"frame {frame}", rgb)]
+        draw = signed_overlay if which == "signed" else red_overlay
         for name, res in self.results.items():
-            tiles.append((f"{name}  ({self.settings.target}, {self.settings.baseline} baseline)",
-                          red_overlay(rgb, res.frame(frame).saliency(which), clip)))
+            tiles.append((f"{name}  ({res.method}, {self.settings.target_name}, {self.settings.baseline_name} baseline)",
+                          draw(rgb, res.frame(frame).saliency(which), clip)))
         return side_by_side(tiles)
 
     def native_saliency(self, model: str, frame: int, which: str = "combined") -> np.ndarray:
@@ -63,8 +65,9 @@ class SaliencyRun:
 
 def run_saliency(models: dict[str, tuple[VONet, Checkpoint]], sequence: KittiSequence, frames: range,
                  settings: IGSettings = IGSettings(), cache: AttributionCache | None = None,
-                 data_label: str = "", progress: bool = True) -> SaliencyRun:
-    """Attribute every frame of ``frames`` for every model (context from frame 0)."""
+                 data_label: str = "", progress: bool = True, method="ig", labels=None) -> SaliencyRun:
+    """Attribute every frame of ``frames`` for every model (context from frame 0) by ``method``
+    (a name or a method object; ``labels(frame, size)``: segmentation ids, for ablation)."""
     results, seconds = {}, {}
     T_star = None
     if settings.target == "loss" and sequence.has_ground_truth:
@@ -77,7 +80,7 @@ def run_saliency(models: dict[str, tuple[VONet, Checkpoint]], sequence: KittiSeq
         size = tuple(ckpt.input_size)
         if size not in stacks:
             stacks[size] = FrameStack.load(sequence, range(frames.stop), size, progress)
-        engine = SequenceIG(model, ckpt, settings, name=name)
+        engine = SequenceExplainer(model, ckpt, settings, name=name, method=method, labels=labels)
         context = engine.context(stacks[size])
         results[name] = engine.explain(stacks[size], frames, context=context, T_star=T_star, cache=cache,
                                        progress=progress, data_label=data_label)
@@ -89,9 +92,10 @@ def run_saliency(models: dict[str, tuple[VONet, Checkpoint]], sequence: KittiSeq
 
 
 def write_saliency(run: SaliencyRun, out, source, animation: str = "gif", which: str = "combined",
-                   segmentation=None) -> Path:
+                   segmentation=None, trust=None) -> Path:
     """The saliency result folder: attributions (NPZ per frame), PNG panels at native resolution,
-    an animation, completeness and moving-object tables, manifest and report."""
+    an animation, completeness and moving-object tables, manifest and report; with ``trust`` (a
+    :class:`~avo_xai.analyses.trust.TrustResult`) its folder as ``trust/``, linked from the report."""
     import pandas as pd
 
     from avo_xai._fs import atomic_dir
@@ -120,6 +124,9 @@ def write_saliency(run: SaliencyRun, out, source, animation: str = "gif", which:
                                   ignore_index=True)
             per_frame.to_csv(tmp / "moving_share.csv", index=False)
             moving_summary(per_frame).to_csv(tmp / "moving_share_summary.csv", index=False)
+            from avo_xai.analyses.moving import moving_differences
+
+            moving_differences(per_frame).to_csv(tmp / "moving_share_differences.csv", index=False)
             moving_origin = segmentation.moving_origin
         timings = {n: {"seconds": round(s, 2), "seconds_per_frame": round(s / max(len(run.frames), 1), 3),
                        "context_seconds": round(run.results[n].context_seconds, 2)} for n, s in run.seconds.items()}
@@ -131,8 +138,13 @@ def write_saliency(run: SaliencyRun, out, source, animation: str = "gif", which:
                                   data={"source": source.label, "root": str(source.root),
                                         "native_size": list(run.sequence.image_size)},
                                   extra={"timings": timings, "cache_hits": run.cache_hits,
-                                         "moving_origin": moving_origin, "models": run.models})
+                                         "moving_origin": moving_origin, "models": run.models,
+                                         "methods": sorted({r.method for r in run.results.values()})})
         write_manifest(tmp, manifest)
+        if trust is not None:
+            from avo_xai.analyses.trust import write_trust
+
+            write_trust(trust, tmp / "trust", source)
         render_report(tmp / "report.html", f"Saliency: sequence {run.sequence.seq}, frames "
                       f"{run.frames.start}:{run.frames.stop}", sections(tmp),
                       subtitle=f"{', '.join(run.models)} on {source.label}")

@@ -14,7 +14,7 @@ from avo_xai.cli._common import (
     resolve_data,
     split_list,
 )
-from avo_xai.cli.saliency_cmd import ig_options
+from avo_xai.cli.saliency_cmd import ig_options, method_option
 
 
 @click.command()
@@ -32,9 +32,10 @@ from avo_xai.cli.saliency_cmd import ig_options
 @kitti_root_option
 @click.option("--camera", default=None)
 @ig_options
+@method_option
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=None)
 def consistency(seg_masks, class_map, mask_encoding, resize_masks, seq, frame_range, models, device, kitti_root,
-                camera, target, baseline, steps, tolerance, max_steps, no_cache, out) -> None:
+                camera, target, baseline, steps, tolerance, max_steps, no_cache, method, out) -> None:
     """Attribution mass per category and frame, top-category timelines, stability summary."""
     from avo_xai._device import resolve_device
     from avo_xai.analyses.consistency import run_consistency, write_consistency
@@ -63,7 +64,8 @@ def consistency(seg_masks, class_map, mask_encoding, resize_masks, seq, frame_ra
     loaded = load_models(split_list(models, "--models"), dev)
     settings = IGSettings(target=target, baseline=baseline, steps=steps, tolerance=tolerance, max_steps=max_steps)
     run = run_saliency(loaded, sequence, frames, settings, cache=None if no_cache else AttributionCache(),
-                       data_label=source.label)
+                       data_label=source.label, method=method,
+                       labels=segmentation.labels if method == "feature_ablation" else None)
     result = run_consistency(run.results, segmentation, seq_id)
     write_consistency(result, run, out, source, segmentation)
     for note in result.notes:

@@ -26,6 +26,7 @@ COMMANDS: dict[str, str] = {
     "saliency": "avo_xai.cli.saliency_cmd:saliency",
     "loss": "avo_xai.cli.loss_cmd:loss",
     "consistency": "avo_xai.cli.consistency_cmd:consistency",
+    "trust": "avo_xai.cli.trust_cmd:trust",
     "report": "avo_xai.cli.report_cmd:report",
     "demo": "avo_xai.cli.demo_cmd:demo",
 }

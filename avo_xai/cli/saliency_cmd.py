@@ -16,19 +16,42 @@ from avo_xai.cli._common import (
 )
 
 
+def _baseline(ctx, param, value):
+    from avo_xai.attribution.baselines import parse_baseline
+    from avo_xai.errors import AvoXaiError
+
+    try:
+        parse_baseline(value)
+    except AvoXaiError as err:
+        raise click.BadParameter(str(err)) from None
+    return value.strip()
+
+
+def method_option(fn):
+    """``--method``: the attribution method (saliency, consistency)."""
+    from avo_xai.attribution.methods import METHODS
+
+    return click.option("--method", type=click.Choice(list(METHODS)), default="ig", show_default=True,
+                        help="Attribution method (captum): ig, gradients, SmoothGrad/VarGrad over IG, "
+                             "GradientShap, occlusion, segment ablation, Grad-CAM, or AVO's attention.")(fn)
+
+
 def ig_options(fn):
-    """Options shared by every command that attributes (saliency, consistency)."""
+    """Options shared by every command that attributes (saliency, consistency, trust)."""
     from avo_xai.attribution.baselines import BASELINES
     from avo_xai.attribution.targets import TARGETS
 
     for opt in reversed([
         click.option("--target", type=click.Choice(TARGETS), default="trans_norm", show_default=True,
                      help="What IG explains: an se(3) component, a norm, or the frame loss."),
-        click.option("--baseline", type=click.Choice(BASELINES), default="black", show_default=True),
+        click.option("--baseline", default="black", show_default=True, callback=_baseline,
+                     help=f"{', '.join(BASELINES)} (the previous frame twice: no motion visible), or frame-K "
+                          "(frame t-K twice)."),
         click.option("--steps", type=click.IntRange(2, 4096), default=50, show_default=True,
                      help="Integration steps (Gauss-Legendre)."),
         click.option("--tolerance", type=click.FloatRange(0, 1), default=None,
-                     help="Double the steps until completeness is at most this (max --max-steps)."),
+                     help="Double the steps until both the completeness error and the quadrature error "
+                          "(n against n/2 steps) are at most this (max --max-steps)."),
         click.option("--max-steps", type=click.IntRange(2, 8192), default=400, show_default=True),
         click.option("--no-cache", is_flag=True, help="Recompute even if cached attributions exist."),
     ]):
@@ -44,11 +67,17 @@ def ig_options(fn):
 @kitti_root_option
 @click.option("--camera", default=None, help="Camera folder (default: image_2 if present, else image_0).")
 @ig_options
+@method_option
+@click.option("--trust", "with_trust", is_flag=True,
+              help="Also run the trust checks (avo-xai trust) and link them from the report.")
+@click.option("--map", "which", type=click.Choice(["combined", "prev", "cur", "signed"]), default="combined",
+              show_default=True, help="Magnitude of both frames, of one, or signed (red: more of the target, "
+                                      "blue: less).")
 @click.option("--animation", type=click.Choice(["gif", "mp4"]), default="gif", show_default=True)
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Result folder (default: runs/saliency-SEQ-START-END).")
 def saliency(seq, frame_range, models, device, kitti_root, camera, target, baseline, steps, tolerance, max_steps,
-             no_cache, animation, out) -> None:
+             no_cache, method, with_trust, which, animation, out) -> None:
     """Which pixels of both input frames drive each model's pose estimate."""
     from avo_xai._device import resolve_device
     from avo_xai.analyses.saliency import run_saliency, write_saliency
@@ -61,6 +90,7 @@ def saliency(seq, frame_range, models, device, kitti_root, camera, target, basel
         open_sequence,
     )
     from avo_xai.cli._output import check_result_out
+    from avo_xai.errors import AvoXaiError
 
     dev = resolve_device(device)
     if out is not None:  # before anything runs (the built-in data may need rendering first)
@@ -74,15 +104,29 @@ def saliency(seq, frame_range, models, device, kitti_root, camera, target, basel
     loaded = load_models(split_list(models, "--models"), dev)
     settings = IGSettings(target=target, baseline=baseline, steps=steps, tolerance=tolerance, max_steps=max_steps)
     segmentation = builtin_segmentation(sequence)
+    labels = None
+    if method == "feature_ablation":
+        if segmentation is None:
+            raise AvoXaiError("--method feature_ablation ablates segmentation classes, and this data has no masks; "
+                              "use avo-xai consistency --seg-masks DIR --method feature_ablation")
+        labels = segmentation.labels
     run = run_saliency(loaded, sequence, frames, settings, cache=None if no_cache else AttributionCache(),
-                       data_label=source.label)
-    write_saliency(run, out, source, animation=animation, segmentation=segmentation)
+                       data_label=source.label, method=method, labels=labels)
+    trust = None
+    if with_trust:
+        from avo_xai.analyses.trust import TrustSettings, run_trust
+
+        methods = tuple(dict.fromkeys((method, "saliency", "input_x_gradient")))
+        trust = run_trust(loaded, sequence, frames, settings, TrustSettings(methods=methods), labels=labels)
+    write_saliency(run, out, source, animation=animation, which=which, segmentation=segmentation, trust=trust)
     echo_moving_share(out)
     for name, res in run.results.items():
-        c = [f.completeness for f in res.frames]
-        click.echo(f"{name}: {len(res.frames)} frames in {run.seconds[name]:.1f} s "
-                   f"({run.seconds[name] / len(res.frames):.2f} s/frame), completeness median "
-                   f"{sorted(c)[len(c) // 2]:.3f}, max {max(c):.3f}")
+        c = sorted(f.completeness for f in res.frames)
+        cover = sorted(f.covered_share for f in res.frames)
+        quality = (f", completeness median {c[len(c) // 2]:.3f}, max {c[-1]:.3f}" if res.method == "ig" else "")
+        click.echo(f"{name}: {len(res.frames)} frames by {res.method} in {run.seconds[name]:.1f} s "
+                   f"({run.seconds[name] / len(res.frames):.2f} s/frame){quality}; F(x) - F(baseline) covers "
+                   f"{100 * cover[len(cover) // 2]:.0f}% of F(x) (median)")
     if run.cache_hits:
         click.echo(f"{run.cache_hits} frames came from the attribution cache")
     click.echo(f"wrote {out}/report.html")

@@ -6,10 +6,8 @@ from pathlib import Path
 
 from avo_xai._fs import atomic_dir, check_output_dir, check_output_file
 from avo_xai.report.html import Section, key_values, render_report
-from avo_xai.report.sections import figures, sections
+from avo_xai.report.sections import KINDS, figures, sections
 from avo_xai.results import build_manifest, read_manifest, write_manifest
-
-KINDS = ("saliency", "loss", "consistency", "evaluate")
 
 
 def assemble(folders: list[str | Path], out: str | Path, fmt: str = "html", title: str = "avo-xai report") -> Path:

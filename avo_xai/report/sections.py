@@ -20,11 +20,12 @@ from avo_xai.report.html import (
     table,
 )
 from avo_xai.errors import AvoXaiError, ResultError
+from avo_xai.report.trust_sections import linked_trust, trust_figures, trust_sections
 from avo_xai.results import MANIFEST, read_manifest
 from avo_xai.viz.plots import image_sheet, loss_figure, timeline_figure
 from avo_xai.viz.trajectories import plot_trajectories
 
-KINDS = ("saliency", "loss", "consistency", "evaluate")
+KINDS = ("saliency", "loss", "consistency", "evaluate", "trust")
 
 
 _RERUN = "rerun the command that wrote the folder"
@@ -40,6 +41,13 @@ _COLUMNS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
     "category_means.csv": (("model", "category"), ()),
     "moving_share_summary.csv": (("model", "mean_share", "mean_area", "share_to_area_ratio"),
                                  ("mean_share", "mean_area", "share_to_area_ratio")),
+    # paired model differences with block-bootstrap intervals (absent in folders of older versions)
+    "moving_share_differences.csv": (("model_a", "model_b", "difference", "ci_low", "ci_high"),
+                                     ("difference", "ci_low", "ci_high")),
+    "differences.csv": (("model_a", "model_b", "statistic", "difference", "ci_low", "ci_high"),
+                        ("difference", "ci_low", "ci_high")),
+    "fluctuation_differences.csv": (("model_a", "model_b", "statistic", "difference", "ci_low", "ci_high"),
+                                    ("difference", "ci_low", "ci_high")),
 }
 
 
@@ -60,8 +68,8 @@ def _csv(folder: Path, name: str, required: bool = True, **read_kwargs) -> pd.Da
     missing = [c for c in columns if c not in df.columns]
     if missing:
         raise ResultError(f"{p} lacks the column{'s' if len(missing) > 1 else ''} {', '.join(missing)}; {_RERUN}")
-    for c in numeric:
-        if not pd.api.types.is_numeric_dtype(df[c]):
+    for c in numeric:  # an empty table (one model: no differences) has nothing to check
+        if len(df) and not pd.api.types.is_numeric_dtype(df[c]):
             raise ResultError(f"{p} has non-numbers in column {c}; {_RERUN}")
     return df
 
@@ -155,6 +163,8 @@ def _figures(folder: Path, m: dict) -> list[tuple[str, object]]:
             raise ResultError(f"{folder / 'top.csv'} names categories that {folder / 'categories.json'} has no "
                               f"colour for ({', '.join(unknown[:5])}); {_RERUN}")
         out.append(("timeline", timeline_figure(top, colors, title=f"top salient category, sequence {seq}")))
+    elif kind == "trust":
+        out.extend(trust_figures(folder))
     elif kind == "evaluate":
         for gt_file in sorted((folder / "gt").glob("*.txt")):
             seq = gt_file.stem
@@ -175,7 +185,8 @@ def sections(folder: str | Path, compact: bool = False) -> list[Section]:
     tables (for assembled reports that should stay small)."""
     folder = Path(folder)
     m = read_manifest(folder, KINDS)
-    builder = {"saliency": _saliency, "loss": _loss, "consistency": _consistency, "evaluate": _evaluate}[m["kind"]]
+    builder = {"saliency": _saliency, "loss": _loss, "consistency": _consistency, "evaluate": _evaluate,
+               "trust": _trust}[m["kind"]]
     try:
         return builder(folder, m, compact)
     except AvoXaiError:
@@ -184,14 +195,54 @@ def sections(folder: str | Path, compact: bool = False) -> list[Section]:
         raise _damaged(folder, err) from None
 
 
+# -- intervals ------------------------------------------------------------------------------------
+#: what the intervals of every report are (one sentence, for any section that shows them)
+INTERVALS_NOTE = ("Intervals are circular block-bootstrap percentile intervals over frames (blocks of "
+                  "consecutive frames, since neighbouring frames are correlated; percentiles widened for the "
+                  "number of blocks); a difference is the first model minus the second, both resampled on the "
+                  "same frames.")
+
+
+def _num(v: float) -> str:
+    return "n/a" if pd.isna(v) else f"{v:.3g}"
+
+
+def difference_sentence(row) -> str:
+    """``avo - deepvo: -0.12 [95 % CI -0.3, 0.05]: no significant difference`` for one row of a
+    differences table (with ``statistic, `` in front when the row names one)."""
+    level = row.get("level", 0.95)
+    level = 0.95 if pd.isna(level) else float(level)
+    lo, hi = row["ci_low"], row["ci_high"]
+    if pd.isna(lo) or pd.isna(hi):
+        verdict = "no interval (too few frames)"
+    else:
+        verdict = "significant" if lo > 0 or hi < 0 else "no significant difference"
+    head = f"{row['statistic']}, " if "statistic" in row and not pd.isna(row["statistic"]) else ""
+    return (f"{head}{row['model_a']} - {row['model_b']}: {_num(row['difference'])} "
+            f"[{100 * level:g} % CI {_num(lo)}, {_num(hi)}]: {verdict}")
+
+
+def _differences(folder: Path, name: str, named: bool = True) -> list[str]:
+    """The sentences of a differences table, or none when the folder predates it."""
+    df = _csv(folder, name, required=False)
+    if df is None:
+        return []
+    if not named:
+        df = df.drop(columns="statistic", errors="ignore")
+    return [difference_sentence(r) for _, r in df.iterrows()]
+
+
 def _moving(folder: Path, origin: str) -> list[Section]:
     mv = _csv(folder, "moving_share_summary.csv", required=False)
     if mv is None:
         return []
+    diffs = _differences(folder, "moving_share_differences.csv", named=False)
+    ci = [INTERVALS_NOTE + " ci_low and ci_high bound the ratio."] if "ci_low" in mv.columns else []
     return [Section("Moving-object share", text=[
         f"Share of attribution mass on moving-object pixels ({origin}) against the share of the image they "
         "cover, over frames with moving objects in view; a ratio below 1 means the model looks at moving "
-        "objects less than their area would suggest."], tables=[table(mv, index=False)])]
+        "objects less than their area would suggest.", *ci,
+        *(["Difference of the ratio between models:"] + diffs if diffs else [])], tables=[table(mv, index=False)])]
 
 
 def _saliency(folder: Path, m: dict, compact: bool) -> list[Section]:
@@ -203,24 +254,43 @@ def _saliency(folder: Path, m: dict, compact: bool) -> list[Section]:
         mime = "image/gif" if anim.suffix == ".gif" else "video/mp4"
         figs.append(Figure(f"data:{mime};base64," + base64.b64encode(anim.read_bytes()).decode("ascii"),
                            f"animation of frames {p['frames']}"))
-    summary = comp.groupby("model")["completeness"].agg(["median", "max"]).reset_index()
+    methods = m.get("methods") or ["ig"]
+    ig = methods == ["ig"]
+    agg = {"completeness": ["median", "max"]} if ig else {}
+    if "covered_share" in comp.columns:
+        agg["covered_share"] = ["median", "min"]
+    summary = comp.groupby("model").agg(agg) if agg else comp.groupby("model").size().to_frame("frames")
+    summary.columns = [" ".join(c) if isinstance(c, tuple) else c for c in summary.columns]
+    summary = summary.reset_index()
     timings = pd.DataFrame(m.get("timings", {})).T.reset_index(names="model")
+    what = "Integrated gradients" if ig else f"{', '.join(methods)} (captum)"
+    signed = p.get("map") == "signed"
+    colour = ("Red is evidence for more of the target, blue for less: the attribution summed over colour "
+              "channels and both frames with its sign," if signed else
+              "Red intensity is |attribution| summed over colour channels and over both frames of the pair,")
+    comp_notes = ([f"{int((comp['completeness'] > p.get('warn_above', 0.05)).sum())} frames above "
+                   f"{p.get('warn_above', 0.05):.0%}"] if ig and (comp["completeness"] > p.get("warn_above", 0.05)).any()
+                  else [])
     return [
         Section(f"Saliency: sequence {p['seq']}, frames {p['frames']}", text=[
-            f"Integrated gradients of {p['target']} with the {p['baseline']} baseline, {p['steps']} steps. Red "
-            "intensity is |attribution| summed over colour channels and over both frames of the pair, upsampled "
+            f"{what} of {p['target']} with the {p['baseline']} baseline, {p['steps']} steps. {colour} upsampled "
             f"to the native frame size; one colour scale (the {p['clip_percentile']:g}th percentile, "
             f"{p['clip_value']:.3g}) is shared by every frame and model."], figures=figs),
         *_moving(folder, m.get("moving_origin", "")),
-        Section("Completeness", text=[
-            "|sum(attr) - (F(x) - F(baseline))| / |F(x) - F(baseline)| per frame. Integration error dominates: "
-            "raise --steps or pass --tolerance to shrink it."],
-            notes=[f"{int((comp['completeness'] > p.get('warn_above', 0.05)).sum())} frames above "
-                   f"{p.get('warn_above', 0.05):.0%}"] if (comp["completeness"] > p.get("warn_above", 0.05)).any() else [],
-            tables=[table(summary, index=False)] + ([] if compact else [table(comp, index=False)])),
+        *linked_trust(folder),
+        Section("Completeness and coverage", text=[
+            "Completeness: |sum(attr) - (F(x) - F(baseline))| / |F(x) - F(baseline)| per frame (integration "
+            "error; raise --steps or pass --tolerance). Covered share: (F(x) - F(baseline)) / F(x), the part of "
+            "the output that the attribution explains at all; the rest is what the baseline pair already gives "
+            "(through the recurrent state, for instance; the static baseline leaves only the motion)."],
+            notes=comp_notes, tables=[table(summary, index=False)] + ([] if compact else [table(comp, index=False)])),
         Section("Timings", tables=[table(timings, index=False)]),
         _provenance(m),
     ]
+
+
+def _trust(folder: Path, m: dict, compact: bool) -> list[Section]:
+    return [*trust_sections(folder, m, compact, _csv, difference_sentence, INTERVALS_NOTE), _provenance(m)]
 
 
 def _loss(folder: Path, m: dict, compact: bool) -> list[Section]:
@@ -229,12 +299,19 @@ def _loss(folder: Path, m: dict, compact: bool) -> list[Section]:
         Section(f"Loss trace: sequence {p['seq']}, frames {p['frames']}", text=[
             "The paper's frame-to-frame loss 1/2 g^T Sigma^-1 g (each checkpoint's training covariance) per "
             f"model; shaded: the share of the image covered by {m.get('moving_origin', 'moving objects')}. "
-            "The share_ columns split the loss among the axes x y z rx ry rz (translation first)."],
+            "The share_ columns split the loss among the axes x y z rx ry rz (translation first).",
+            *_interval_text(folder, "fluctuation_differences.csv")],
             figures=_figure_sections(folder), tables=[table(_csv(folder, "fluctuation.csv"), "fluctuation per model",
                                                             index=False)]),
         *([] if compact else [Section("Per-frame values", tables=[table(_csv(folder, "loss.csv"), index=False)])]),
         _provenance(m),
     ]
+
+
+def _interval_text(folder: Path, name: str) -> list[str]:
+    """What the intervals are and one sentence per model difference (nothing for older folders)."""
+    diffs = _differences(folder, name)
+    return [INTERVALS_NOTE + " Differences between models:", *diffs] if diffs else []
 
 
 def _consistency(folder: Path, m: dict, compact: bool) -> list[Section]:
@@ -243,7 +320,8 @@ def _consistency(folder: Path, m: dict, compact: bool) -> list[Section]:
         Section(f"Salient-category consistency: sequence {p['seq']}, frames {p['frames']}", text=[
             f"For each frame the category with the largest share of attribution mass ({m.get('origin', '')}); "
             "switches count changes of the top category between consecutive frames, entropy is that of the "
-            "top-category distribution (bits)."], notes=m.get("notes", []),
+            "top-category distribution (bits).", *_interval_text(folder, "differences.csv")],
+            notes=m.get("notes", []),
             figures=_figure_sections(folder), tables=[table(_csv(folder, "summary.csv"), "summary per model",
                                                             index=False)]),
         *_moving(folder, m.get("moving_origin", "")),

@@ -1,0 +1,100 @@
+"""``avo-xai trust``: can the explanations be trusted? Coverage, memory share, cascading
+randomisation, deletion / insertion / ROAD faithfulness and infidelity, with intervals."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from avo_xai.cli._common import (
+    device_option,
+    kitti_root_option,
+    models_option,
+    parse_seqs,
+    resolve_data,
+    split_list,
+)
+from avo_xai.cli.saliency_cmd import ig_options
+
+
+@click.command()
+@click.option("--seq", required=True, help="Sequence id, e.g. 07.")
+@click.option("--frames", "frame_range", default=None, help="START:END (END exclusive), e.g. 100:150.")
+@models_option
+@click.option("--methods", default="ig,saliency,input_x_gradient", show_default=True,
+              help="Comma-separated attribution methods to check (see avo-xai saliency --method).")
+@device_option
+@kitti_root_option
+@click.option("--camera", default=None)
+@ig_options
+@click.option("--sanity-frames", type=click.IntRange(0, 1000), default=5, show_default=True,
+              help="Frames (evenly spaced) of the randomisation cascade; 0 skips it.")
+@click.option("--sanity-steps", type=click.IntRange(2, 4096), default=16, show_default=True,
+              help="IG steps of the randomised models.")
+@click.option("--patch", type=click.IntRange(1, 256), default=16, show_default=True,
+              help="Patch size (pixels at the model's input size) of the deletion and insertion curves.")
+@click.option("--road-every", type=click.IntRange(1, 10000), default=5, show_default=True,
+              help="ROAD (noisy linear imputation) curves on every N-th frame; plain ones on all.")
+@click.option("--no-memory", is_flag=True, help="Skip the memory attribution.")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Result folder (default: runs/trust-SEQ-START-END).")
+def trust(seq, frame_range, models, methods, device, kitti_root, camera, target, baseline, steps, tolerance,
+          max_steps, no_cache, sanity_frames, sanity_steps, patch, road_every, no_memory, seed, out) -> None:
+    """Trust checks of each model's explanations: trust.csv, curves and report.html."""
+    from avo_xai._device import resolve_device
+    from avo_xai.analyses.trust import TrustSettings, run_trust, write_trust
+    from avo_xai.attribution.engine import IGSettings
+    from avo_xai.attribution.methods import make_method
+    from avo_xai.cli._analysis import builtin_segmentation, load_models, open_sequence
+    from avo_xai.cli._output import check_result_out
+
+    dev = resolve_device(device)
+    method_list = split_list(methods, "--methods")
+    for m in method_list:
+        make_method(m)  # unknown names fail before anything runs
+    if out is not None:
+        check_result_out(out, "trust", kitti_root, models)
+    (seq_id,) = parse_seqs(seq)[:1]
+    source = resolve_data(kitti_root, [seq_id])
+    sequence, frames = open_sequence(source, seq_id, camera, frame_range, target)
+    if out is None:
+        out = Path("runs") / f"trust-{seq_id}-{frames.start}-{frames.stop}"
+        check_result_out(out, "trust", kitti_root, models)
+    loaded = load_models(split_list(models, "--models"), dev)
+    labels = None
+    if "feature_ablation" in method_list:
+        segmentation = builtin_segmentation(sequence)
+        if segmentation is None:
+            from avo_xai.errors import AvoXaiError
+
+            raise AvoXaiError("--methods feature_ablation ablates segmentation classes, and this data has no "
+                              "masks; drop it from --methods")
+        labels = segmentation.labels
+    settings = IGSettings(target=target, baseline=baseline, steps=steps, tolerance=tolerance, max_steps=max_steps,
+                          seed=seed)
+    ts = TrustSettings(methods=tuple(method_list), sanity=sanity_frames > 0, sanity_frames=sanity_frames,
+                       sanity_steps=sanity_steps, patch=patch, road_every=road_every, memory=not no_memory, seed=seed)
+    from avo_xai.attribution.cache import AttributionCache
+
+    result = run_trust(loaded, sequence, frames, settings, ts, labels=labels,
+                       cache=None if no_cache else AttributionCache())
+    write_trust(result, out, source)
+    table = result.table()
+    for (model, method), g in table.groupby(["model", "method"], sort=False):
+        parts = []
+        for check, metric, label in (("cascading_randomisation", "spearman", "rank corr. at conv1"),
+                                     ("deletion", "auc_morf", "deletion AUC morf"),
+                                     ("deletion", "auc_random", "random")):
+            v = g[(g["check"] == check) & (g["metric"] == metric)]
+            if check == "deletion":
+                v = v[v["stage"] == "plain"]
+            if len(v):
+                parts.append(f"{label} {v['value'].iloc[-1]:.3f}")
+        click.echo(f"{model} / {method}: " + ", ".join(parts))
+    for model, mem in result.memory.items():
+        t = mem.table()
+        click.echo(f"{model}: memory share {100 * t['memory_share'].mean():.0f}%, pair share "
+                   f"{100 * t['pair_share'].mean():.0f}% of F(x) - F(baseline)")
+    click.echo(f"wrote {out}/trust.csv and {out}/report.html")
