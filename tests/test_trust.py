@@ -12,7 +12,8 @@ from avo_xai.cli.main import main
 
 pytestmark = pytest.mark.xdist_group("trust")
 
-FAST = ["--sanity-frames", "2", "--sanity-steps", "4", "--steps", "8", "--patch", "8", "--road-every", "2"]
+FAST = ["--sanity-frames", "2", "--sanity-steps", "4", "--steps", "8", "--patch", "8", "--road-every", "3",
+        "--curve-steps", "6", "--n-random", "2"]
 
 
 @pytest.fixture(scope="module")

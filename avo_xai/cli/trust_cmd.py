@@ -34,6 +34,10 @@ from avo_xai.cli.saliency_cmd import ig_options
               help="IG steps of the randomised models.")
 @click.option("--patch", type=click.IntRange(1, 256), default=16, show_default=True,
               help="Patch size (pixels at the model's input size) of the deletion and insertion curves.")
+@click.option("--curve-steps", type=click.IntRange(2, 1000), default=20, show_default=True,
+              help="Points of each deletion / insertion curve (besides both ends).")
+@click.option("--n-random", type=click.IntRange(1, 100), default=5, show_default=True,
+              help="Random orders averaged for the random curve.")
 @click.option("--road-every", type=click.IntRange(1, 10000), default=5, show_default=True,
               help="ROAD (noisy linear imputation) curves on every N-th frame; plain ones on all.")
 @click.option("--no-memory", is_flag=True, help="Skip the memory attribution.")
@@ -41,7 +45,7 @@ from avo_xai.cli.saliency_cmd import ig_options
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Result folder (default: runs/trust-SEQ-START-END).")
 def trust(seq, frame_range, models, methods, device, kitti_root, camera, target, baseline, steps, tolerance,
-          max_steps, no_cache, sanity_frames, sanity_steps, patch, road_every, no_memory, seed, out) -> None:
+          max_steps, no_cache, sanity_frames, sanity_steps, patch, curve_steps, n_random, road_every, no_memory, seed, out) -> None:
     """Trust checks of each model's explanations: trust.csv, curves and report.html."""
     from avo_xai._device import resolve_device
     from avo_xai.analyses.trust import TrustSettings, run_trust, write_trust
@@ -75,7 +79,8 @@ def trust(seq, frame_range, models, methods, device, kitti_root, camera, target,
     settings = IGSettings(target=target, baseline=baseline, steps=steps, tolerance=tolerance, max_steps=max_steps,
                           seed=seed)
     ts = TrustSettings(methods=tuple(method_list), sanity=sanity_frames > 0, sanity_frames=sanity_frames,
-                       sanity_steps=sanity_steps, patch=patch, road_every=road_every, memory=not no_memory, seed=seed)
+                       sanity_steps=sanity_steps, patch=patch, curve_steps=curve_steps,
+                       n_random=n_random, road_every=road_every, memory=not no_memory, seed=seed)
     from avo_xai.attribution.cache import AttributionCache
 
     result = run_trust(loaded, sequence, frames, settings, ts, labels=labels,
