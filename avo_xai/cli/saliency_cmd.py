@@ -127,6 +127,10 @@ def saliency(seq, frame_range, models, device, kitti_root, camera, target, basel
         click.echo(f"{name}: {len(res.frames)} frames by {res.method} in {run.seconds[name]:.1f} s "
                    f"({run.seconds[name] / len(res.frames):.2f} s/frame){quality}; F(x) - F(baseline) covers "
                    f"{100 * cover[len(cover) // 2]:.0f}% of F(x) (median)")
+    if tolerance is not None:
+        q = [f.quadrature_error for r in run.results.values() for f in r.frames if f.quadrature_error == f.quadrature_error]
+        click.echo(f"--tolerance {tolerance:g} bounded both the completeness error and the quadrature error "
+                   f"(n against n/2 steps; worst {max(q, default=float('nan')):.2g})")
     if run.cache_hits:
         click.echo(f"{run.cache_hits} frames came from the attribution cache")
     click.echo(f"wrote {out}/report.html")
