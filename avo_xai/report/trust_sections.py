@@ -104,7 +104,9 @@ def trust_sections(folder: Path, m: dict, compact: bool, csv, difference_sentenc
         "(F(x) - F(baseline)) / F(x), the part of the output any attribution can explain. Rank corr. conv1: "
         "Spearman correlation of |A| with the trained model's maps once every layer is re-initialised (low is "
         "good; a flagged method's maps barely change). Deletion AUC: the mean normalised output as patches are "
-        "replaced most relevant first; lower than random means the ranking finds what the output depends on.",
+        "replaced most relevant first; lower than random means the ranking finds what the output depends on. "
+        "With plain replacement, insertion most relevant first passes through the same images as deletion "
+        "least relevant first, so those two areas agree; ROAD breaks that symmetry.",
         intervals_note], tables=[table(summary, index=False)])]
     flagged = summary[summary.get("flagged", pd.Series(dtype=float)) == 1.0] if "flagged" in summary else summary[:0]
     if len(flagged):
