@@ -32,9 +32,11 @@ def shared_clip(maps: Iterable[np.ndarray], percentile: float = 99.0) -> float:
     return clip if clip > 0 else float(values.max(initial=0.0)) or 1.0
 
 
-def red_overlay(rgb: np.ndarray, saliency: np.ndarray, clip: float, strength: float = 0.9,
-                desaturate: float = 0.6) -> np.ndarray:
-    """Blend red into a desaturated frame with opacity |saliency| / clip (clipped to 1)."""
+BLUE_RGB = np.array([30.0, 90.0, 255.0], np.float32)
+
+
+def _blend(rgb: np.ndarray, saliency: np.ndarray, clip: float, strength: float, desaturate: float,
+           signed: bool) -> np.ndarray:
     if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:
         raise ValueError("rgb must be an (H, W, 3) uint8 RGB image")
     sal = to_native(saliency, rgb.shape[:2])
@@ -42,25 +44,21 @@ def red_overlay(rgb: np.ndarray, saliency: np.ndarray, clip: float, strength: fl
     gray = img.mean(axis=2, keepdims=True)
     base = (img * (1 - desaturate) + gray * desaturate) * 0.85
     a = np.clip(np.abs(sal) / max(clip, 1e-30), 0.0, 1.0)[..., None] * strength
-    return np.clip(base * (1 - a) + RED_RGB * a, 0, 255).astype(np.uint8)
+    colour = np.where(sal[..., None] >= 0, RED_RGB, BLUE_RGB) if signed else RED_RGB
+    return np.clip(base * (1 - a) + colour * a, 0, 255).astype(np.uint8)
 
 
-BLUE_RGB = np.array([30.0, 90.0, 255.0], np.float32)
+def red_overlay(rgb: np.ndarray, saliency: np.ndarray, clip: float, strength: float = 0.9,
+                desaturate: float = 0.6) -> np.ndarray:
+    """Blend red into a desaturated frame with opacity |saliency| / clip (clipped to 1)."""
+    return _blend(rgb, saliency, clip, strength, desaturate, signed=False)
 
 
 def signed_overlay(rgb: np.ndarray, signed: np.ndarray, clip: float, strength: float = 0.9,
                    desaturate: float = 0.6) -> np.ndarray:
     """Red where the map is positive (evidence for more of the target), blue where negative
     (evidence for less), opacity |map| / clip, over a desaturated frame."""
-    if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:
-        raise ValueError("rgb must be an (H, W, 3) uint8 RGB image")
-    sal = to_native(signed, rgb.shape[:2])
-    img = rgb.astype(np.float32)
-    gray = img.mean(axis=2, keepdims=True)
-    base = (img * (1 - desaturate) + gray * desaturate) * 0.85
-    a = np.clip(np.abs(sal) / max(clip, 1e-30), 0.0, 1.0)[..., None] * strength
-    colour = np.where(sal[..., None] >= 0, RED_RGB, BLUE_RGB)
-    return np.clip(base * (1 - a) + colour * a, 0, 255).astype(np.uint8)
+    return _blend(rgb, signed, clip, strength, desaturate, signed=True)
 
 
 def label_image(rgb: np.ndarray, text: str, height: int = 22) -> np.ndarray:
