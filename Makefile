@@ -11,7 +11,7 @@ $(STAMP): pyproject.toml constraints-cpu.txt
 	$(PY) -m pip install --quiet --upgrade pip
 	# torch first, pinned to the CPU build, so that nothing below resolves to a CUDA build
 	$(PY) -m pip install --quiet -c constraints-cpu.txt torch
-	$(PY) -m pip install --quiet -c constraints-cpu.txt -e '.[dev]'
+	$(PY) -m pip install --quiet -c constraints-cpu.txt -e '.[dev,cluster,segment]'
 	# quantus (a test dependency: cross-checks a faithfulness metric) without its declared
 	# dependencies: it asks for opencv-python, whose cv2 would replace opencv-python-headless's
 	$(PY) -m pip install --quiet --no-deps 'quantus==0.6.0'
