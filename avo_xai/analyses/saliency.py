@@ -1,9 +1,18 @@
-"""Saliency: integrated gradients of several models over one frame range, with one colour scale
-shared across frames and models, side-by-side overlay panels and an animation."""
+"""Saliency: attributions of several models over one frame range, with one colour scale shared
+across frames and models, side-by-side overlay panels and an animation.
+
+The work goes in shards (:mod:`avo_xai.attribution.shards`) through a runner, this process or a
+Ray cluster (:mod:`avo_xai.cluster`); each frame's maps go to disk as they come, so that memory
+does not grow with the number of frames, and every summary reads them back one at a time.
+"""
 
 from __future__ import annotations
 
+import shutil
+import tempfile
 import time
+import warnings
+import weakref
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -11,15 +20,26 @@ import numpy as np
 import torch
 
 from avo_xai.attribution.cache import AttributionCache
-from avo_xai.attribution.engine import IGSettings, SequenceExplainer
-from avo_xai.attribution.result import AttributionResult
+from avo_xai.attribution.engine import IGSettings, completeness_warning
+from avo_xai.attribution.result import AttributionResult, StoredFrames
+from avo_xai.attribution.shards import (
+    SHARD_FRAMES,
+    ShardJob,
+    light_checkpoint,
+    plan_context,
+    plan_shards,
+    run_shard,
+)
 from avo_xai.data.kitti import KittiSequence
-from avo_xai.inference.frames import FrameStack
 from avo_xai.models.checkpoint import Checkpoint
 from avo_xai.models.vonet import VONet
-from avo_xai.viz.overlay import red_overlay, shared_clip, side_by_side, signed_overlay, to_native
+from avo_xai.viz.overlay import StreamingClip, red_overlay, side_by_side, signed_overlay, to_native
 
 CLIP_PERCENTILE = 99.0
+#: the animation holds at most this many panels (evenly spaced over longer runs), so that its
+#: memory and size do not grow with the run; every frame's panel is a file in ``panels/``
+ANIMATION_FRAMES = 120
+ANIMATION_MAX_WIDTH = 1600
 
 
 @dataclass
@@ -34,71 +54,209 @@ class SaliencyRun:
     data_label: str = ""
     seconds: dict[str, float] = field(default_factory=dict)
     cache_hits: int = 0
+    xi: dict[str, dict[int, np.ndarray]] = field(default_factory=dict)  # the models' estimates
+    shards: list[dict] = field(default_factory=list)  # what each shard did (manifest)
+    contexts: dict[str, dict] = field(default_factory=dict)  # how each model's shard starts were found
+    runner: dict = field(default_factory=dict)
+    wall_seconds: float = 0.0
+    _clips: dict = field(default_factory=dict, repr=False)
 
     @property
     def models(self) -> list[str]:
         return list(self.results)
 
+    @property
+    def computed(self) -> int:
+        return sum(len(s["computed"]) for s in self.shards)
+
     def clip(self, which: str = "combined", percentile: float = CLIP_PERCENTILE) -> float:
-        """One percentile clip over every frame of every model (maps at native resolution are
-        upsampled copies, so the input-size maps give the same percentile)."""
-        return shared_clip([np.abs(r.saliency_stack(which)) for r in self.results.values()], percentile)
+        """One percentile clip of |map| over every frame of every model (maps at native
+        resolution are upsampled copies, so the input-size maps give the same percentile),
+        reading one frame at a time."""
+        key = (which, percentile)
+        if key not in self._clips:
+            n = sum(len(r.frames) * int(np.prod(r.input_size)) for r in self.results.values())
+            acc = StreamingClip(n, percentile)
+            for r in self.results.values():
+                for fa in r.frames:
+                    acc.add(np.abs(fa.saliency(which)))
+            self._clips[key] = acc.value()
+        return self._clips[key]
 
     def overlay(self, model: str, frame: int, clip: float, which: str = "combined") -> np.ndarray:
         rgb = self.sequence.load_rgb(frame)
         draw = signed_overlay if which == "signed" else red_overlay
         return draw(rgb, self.results[model].frame(frame).saliency(which), clip)
 
-    def panel(self, frame: int, clip: float, which: str = "combined") -> np.ndarray:
-        """Side-by-side overlays of all models for one frame, on the frame itself."""
+    def panel(self, frame: int, clip: float, which: str = "combined", captions: dict[str, str] | None = None) -> np.ndarray:
+        """Side-by-side overlays of all models for one frame, on the frame itself; ``captions``:
+        a line per model under its title (its estimate against the ground truth)."""
         rgb = self.sequence.load_rgb(frame)
         tiles = [(f"frame {frame}", rgb)]
         draw = signed_overlay if which == "signed" else red_overlay
         for name, res in self.results.items():
-            tiles.append((f"{name}  ({res.method}, {self.settings.target_name}, {self.settings.baseline_name} baseline)",
-                          draw(rgb, res.frame(frame).saliency(which), clip)))
+            title = f"{name}  ({res.method}, {self.settings.target_name}, {self.settings.baseline_name} baseline)"
+            if captions and captions.get(name):
+                title = f"{title}  {captions[name]}"
+            tiles.append((title, draw(rgb, res.frame(frame).saliency(which), clip)))
         return side_by_side(tiles)
 
     def native_saliency(self, model: str, frame: int, which: str = "combined") -> np.ndarray:
         return to_native(self.results[model].frame(frame).saliency(which), self.sequence.image_size)
 
 
+def _ground_truth(sequence: KittiSequence, frames: range) -> dict[int, np.ndarray] | None:
+    if not sequence.has_ground_truth:
+        return None
+    rel = sequence.relative_poses()
+    return {t: np.asarray(rel[t - 1], np.float32)[None] for t in frames}
+
+
 def run_saliency(models: dict[str, tuple[VONet, Checkpoint]], sequence: KittiSequence, frames: range,
                  settings: IGSettings = IGSettings(), cache: AttributionCache | None = None,
-                 data_label: str = "", progress: bool = True, method="ig", labels=None) -> SaliencyRun:
+                 data_label: str = "", progress: bool = True, method="ig", labels=None, runner=None,
+                 shard_frames: int = SHARD_FRAMES, workdir: str | Path | None = None,
+                 device: str | None = None) -> SaliencyRun:
     """Attribute every frame of ``frames`` for every model (context from frame 0) by ``method``
-    (a name or a method object; ``labels(frame, size)``: segmentation ids, for ablation)."""
-    results, seconds = {}, {}
-    T_star = None
-    if settings.target == "loss" and sequence.has_ground_truth:
-        rel = sequence.relative_poses()
-        T_star = {t: torch.as_tensor(rel[t - 1], dtype=torch.float32)[None] for t in frames}
-    stacks: dict[tuple[int, int], FrameStack] = {}
-    hits0 = cache.hits if cache is not None else 0
+    (a name or a method object; ``labels(frame, size)``: segmentation ids, for ablation).
+
+    ``runner``: where the shards run (:func:`avo_xai.cluster.make_runner`; default this
+    process); ``device``: where workers put the models (default: where they are). Each frame's
+    maps go to ``workdir`` (default: a temporary folder removed with the run) as they come."""
+    from avo_xai.cluster import SerialRunner
+
+    t_run = time.perf_counter()
+    runner = runner or SerialRunner()
+    serial = isinstance(runner, SerialRunner)
+    owner = _TemporaryFolder() if workdir is None else None
+    workdir = owner.path if owner is not None else Path(workdir)
+    T_star = _ground_truth(sequence, frames) if settings.target_name == "loss" or settings.target == "loss" else None
+    cache_root = None if cache is None else str(cache.root)
+    shards = plan_shards(list(models), sequence.seq, frames, shard_frames)
+    handles = {name: runner.share(model) for name, (model, _) in models.items()}
+    light = {name: light_checkpoint(ckpt) for name, (_, ckpt) in models.items()}
+    ctx_args = [(handles[name], light[name], str(sequence.dataset.root), sequence.camera, sequence.seq,
+                 [s for s in shards if s.model == name], settings, cache_root, name)
+                for name in models]
+    plans = {p.model: p for p in runner.map(_context_task, ctx_args, weights=[1] * len(ctx_args),
+                                            desc="context", progress=False)}
+    jobs = [(ShardJob(shard=s, checkpoint=light[s.model], data_root=str(sequence.dataset.root),
+                      camera=sequence.camera, settings=settings, start=plans[s.model].starts[s.start],
+                      method=method, labels=labels,
+                      T_star=None if T_star is None else {t: T_star[t] for t in s.frames},
+                      cache_root=cache_root, device=None if serial else device,
+                      progress=progress and serial and len(shards) == 1), handles[s.model]) for s in shards]
+    seconds = {name: 0.0 for name in models}
+    xi: dict[str, dict[int, np.ndarray]] = {name: {} for name in models}
+    extras: dict[str, dict] = {name: {} for name in models}
+    records, hits = [], 0
+    for report in runner.map(run_shard, jobs, weights=[len(s.frames) for s in shards],
+                             desc=f"attribution seq {sequence.seq} ({runner.workers} worker"
+                                  f"{'s' if runner.workers > 1 else ''})", progress=progress):
+        name = report.shard.model
+        folder = workdir / name
+        folder.mkdir(parents=True, exist_ok=True)
+        for t, data in report.frames:  # each frame to disk as it comes; nothing kept in memory
+            (folder / f"{t:06d}.npz").write_bytes(data)
+        xi[name].update(report.xi)
+        extras[name].update(report.extras)
+        seconds[name] += report.seconds
+        hits += len(report.cached)
+        if cache is not None:  # workers count in their own cache objects
+            cache.hits += len(report.cached)
+            cache.misses += len(report.computed)
+        records.append({"model": name, "frames": f"{report.shard.start}:{report.shard.stop}",
+                        "computed": report.computed, "cached": report.cached, "seconds": round(report.seconds, 3),
+                        "context_seconds": round(report.context_seconds, 3), "pid": report.pid,
+                        "host": report.host})
+    results = {}
     for name, (model, ckpt) in models.items():
-        t0 = time.perf_counter()
-        size = tuple(ckpt.input_size)
-        if size not in stacks:
-            stacks[size] = FrameStack.load(sequence, range(frames.stop), size, progress)
-        engine = SequenceExplainer(model, ckpt, settings, name=name, method=method, labels=labels)
-        context = engine.context(stacks[size])
-        results[name] = engine.explain(stacks[size], frames, context=context, T_star=T_star, cache=cache,
-                                       progress=progress, data_label=data_label)
-        seconds[name] = time.perf_counter() - t0
-    hits = (cache.hits - hits0) if cache is not None else 0
-    return SaliencyRun(sequence=sequence, frames=frames, settings=settings, results=results,
-                       checkpoints={n: c for n, (_, c) in models.items()}, data_label=data_label,
-                       seconds=seconds, cache_hits=hits)
+        proto = _record(model, ckpt, name, settings, method, sequence.seq, data_label)
+        proto.frames = StoredFrames(workdir / name, list(frames))
+        proto.frames.keepalive = owner  # the temporary folder lives as long as a result reads it
+        proto.seconds = seconds[name]
+        proto.context_seconds = plans[name].seconds
+        proto.extras = extras[name]
+        results[name] = proto
+        message = completeness_warning(name, list(proto.frames), settings.warn_above) if proto.method == "ig" else None
+        if message:
+            warnings.warn(message, stacklevel=2)
+    records.sort(key=lambda r: (list(models).index(r["model"]), int(r["frames"].split(":")[0])))
+    run = SaliencyRun(sequence=sequence, frames=frames, settings=settings, results=results,
+                      checkpoints={n: c for n, (_, c) in models.items()}, data_label=data_label,
+                      seconds=seconds, cache_hits=hits, xi=xi, shards=records,
+                      contexts={n: p.record() for n, p in plans.items()},
+                      runner={**runner.describe(), "shard_frames": shard_frames, "shards": len(shards)},
+                      wall_seconds=time.perf_counter() - t_run)
+    return run
+
+
+class _TemporaryFolder:
+    """A folder removed when the last result reading from it is gone."""
+
+    def __init__(self) -> None:
+        self.path = Path(tempfile.mkdtemp(prefix="avo-xai-run-"))
+        weakref.finalize(self, shutil.rmtree, str(self.path), True)
+
+
+def _context_task(model, ckpt, data_root, camera, seq, shards, settings, cache_root, name):
+    """The shard starts of one model (a task, so that on a cluster a GPU worker runs it)."""
+    from avo_xai.data.kitti import KittiOdometry
+
+    sequence = KittiOdometry(data_root).sequence(seq, camera=camera)
+    cache = AttributionCache(cache_root) if cache_root is not None else None
+    return plan_context(model, ckpt, sequence, shards, settings, cache=cache, name=name)
+
+
+def _record(model, ckpt, name, settings, method, seq, data_label) -> AttributionResult:
+    """An empty result of ``name`` as its engine would record it (method name, signedness)."""
+    from avo_xai.attribution.methods import method_name, resolve_method
+
+    m = resolve_method(method)
+    return AttributionResult(model=name, arch=ckpt.arch, checkpoint_sha256=ckpt.sha256 or "", seq=seq,
+                             target=settings.target_name or "custom", baseline=settings.baseline_name or "custom",
+                             steps=settings.steps, input_size=tuple(ckpt.input_size), data=data_label,
+                             method=method_name(m), signed=bool(getattr(m, "signed", True)))
+
+
+def _alternative_map(run: SaliencyRun, which: str) -> str | None:
+    """The map the report's toggle switches to: signed beside a magnitude map where the
+    method's signs mean something, and the combined magnitude beside a signed map."""
+    if which == "signed":
+        return "combined"
+    return "signed" if all(r.signed for r in run.results.values()) else None
+
+
+def _animation_frames(frames: range) -> set[int]:
+    if len(frames) <= ANIMATION_FRAMES:
+        return set(frames)
+    pick = np.linspace(0, len(frames) - 1, ANIMATION_FRAMES).round().astype(int)
+    return {frames[k] for k in pick}
+
+
+def _shrink(img: np.ndarray) -> np.ndarray:
+    import cv2
+
+    h, w = img.shape[:2]
+    if w <= ANIMATION_MAX_WIDTH:
+        return img
+    return cv2.resize(img, (ANIMATION_MAX_WIDTH, round(h * ANIMATION_MAX_WIDTH / w)), interpolation=cv2.INTER_AREA)
 
 
 def write_saliency(run: SaliencyRun, out, source, animation: str = "gif", which: str = "combined",
-                   segmentation=None, trust=None) -> Path:
-    """The saliency result folder: attributions (NPZ per frame), PNG panels at native resolution,
-    an animation, completeness and moving-object tables, manifest and report; with ``trust`` (a
-    :class:`~avo_xai.analyses.trust.TrustResult`) its folder as ``trust/``, linked from the report."""
+                   segmentation=None, trust=None, captions=None) -> Path:
+    """The saliency result folder: attributions (NPZ per frame), PNG panels at native resolution
+    (and those of the other map, for the report's toggle), an animation, completeness and
+    moving-object tables, manifest and report; with ``trust`` (a
+    :class:`~avo_xai.analyses.trust.TrustResult`) its folder as ``trust/``, linked from the
+    report. ``captions(model, frame) -> str``: a line on each model's tile (its estimate).
+    Frames are drawn and written one at a time."""
+    import json
+
     import pandas as pd
 
     from avo_xai._fs import atomic_dir
+    from avo_xai._progress import tqdm
     from avo_xai.analyses.moving import moving_share, moving_summary
     from avo_xai.report.html import render_report
     from avo_xai.report.sections import sections
@@ -108,14 +266,26 @@ def write_saliency(run: SaliencyRun, out, source, animation: str = "gif", which:
     with atomic_dir(out) as tmp:
         for name, res in run.results.items():
             res.save(tmp / name)
-        clip = run.clip(which)
-        (tmp / "panels").mkdir()
-        panels = []
-        for t in run.frames:
-            img = run.panel(t, clip, which)
-            write_png(tmp / "panels" / f"{t:06d}.png", img)
-            panels.append(img)
-        write_animation(tmp / f"saliency.{animation}", panels, fps=5.0)
+        maps = {which: "panels"}
+        alt = _alternative_map(run, which)
+        if alt is not None:
+            maps[alt] = f"panels-{alt}"
+        clips = {m: run.clip(m) for m in maps}
+        for folder in maps.values():
+            (tmp / folder).mkdir()
+        animated, anim_panels = _animation_frames(run.frames), []
+        for t in tqdm(run.frames, desc="panels", unit="frame", leave=False):
+            lines = {n: captions(n, t) for n in run.models} if captions is not None else None
+            for m, folder in maps.items():
+                img = run.panel(t, clips[m], m, captions=lines)
+                write_png(tmp / folder / f"{t:06d}.png", img)
+                if m == which and t in animated:
+                    anim_panels.append(_shrink(img))
+        write_animation(tmp / f"saliency.{animation}", anim_panels, fps=5.0)
+        del anim_panels
+        (tmp / "frames.json").write_text(json.dumps({
+            "frames": list(run.frames), "models": run.models, "default_map": which,
+            "maps": {m: f"{folder}/{{frame:06d}}.png" for m, folder in maps.items()}}, indent=1))
         comp = pd.concat([r.completeness_table() for r in run.results.values()], ignore_index=True)
         comp.to_csv(tmp / "completeness.csv", index=False)
         moving_origin = ""
@@ -132,14 +302,18 @@ def write_saliency(run: SaliencyRun, out, source, animation: str = "gif", which:
                        "context_seconds": round(run.results[n].context_seconds, 2)} for n, s in run.seconds.items()}
         params = {"seq": run.sequence.seq, "frames": f"{run.frames.start}:{run.frames.stop}",
                   "camera": run.sequence.camera, "map": which, "clip_percentile": CLIP_PERCENTILE,
-                  "clip_value": clip, **run.settings.to_dict()}
+                  "clip_value": clips[which], **run.settings.to_dict()}
+        extra = {"timings": timings, "cache_hits": run.cache_hits, "computed_frames": run.computed,
+                 "moving_origin": moving_origin, "models": run.models,
+                 "methods": sorted({r.method for r in run.results.values()}),
+                 "runner": run.runner, "wall_seconds": round(run.wall_seconds, 2),
+                 "context": run.contexts, "shards": run.shards}
+        extra.update(_extra_manifest(run, tmp))
         manifest = build_manifest("saliency", params,
                                   checkpoints={n: checkpoint_record(c) for n, c in run.checkpoints.items()},
                                   data={"source": source.label, "root": str(source.root),
                                         "native_size": list(run.sequence.image_size)},
-                                  extra={"timings": timings, "cache_hits": run.cache_hits,
-                                         "moving_origin": moving_origin, "models": run.models,
-                                         "methods": sorted({r.method for r in run.results.values()})})
+                                  extra=extra)
         write_manifest(tmp, manifest)
         if trust is not None:
             from avo_xai.analyses.trust import write_trust
@@ -149,3 +323,10 @@ def write_saliency(run: SaliencyRun, out, source, animation: str = "gif", which:
                       f"{run.frames.start}:{run.frames.stop}", sections(tmp),
                       subtitle=f"{', '.join(run.models)} on {source.label}")
     return Path(out)
+
+
+def _extra_manifest(run: SaliencyRun, folder: Path) -> dict:
+    """What the prediction beside the explanation adds to a result: ``prediction.csv`` (the
+    models' estimates against the ground truth) and banners for models used on data unlike
+    their training data."""
+    return {}

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import time
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -321,22 +321,50 @@ class SequenceExplainer:
                 progress: bool = True, data_label: str = "") -> AttributionResult:
         """Attribute each frame of ``frames`` (sequence indices; frame 0 has no pair)."""
         s = self.settings
+        t0 = time.perf_counter()
+        self._check_range(stack, frames, context, T_star)
+        context = context or self.context(stack)
+        result = self.empty_result(stack, data_label, context.seconds)
+        result.frames.extend(self.explain_iter(stack, frames, context, T_star, cache, progress))
+        result.seconds = time.perf_counter() - t0
+        result.extras = dict(self._extras)
+        message = completeness_warning(self.name, result.frames, s.warn_above)
+        if message:
+            warnings.warn(message, stacklevel=2)
+        return result
+
+    def empty_result(self, stack: FrameStack, data_label: str = "", context_seconds: float = 0.0) -> AttributionResult:
+        """The result record of this engine's model and settings, without frames."""
+        s = self.settings
+        return AttributionResult(model=self.name, arch=self.ckpt.arch, checkpoint_sha256=self.ckpt.sha256 or "",
+                                 seq=stack.sequence.seq, target=s.target_name or "custom",
+                                 baseline=s.baseline_name or "custom", steps=s.steps,
+                                 input_size=tuple(self.ckpt.input_size), context_seconds=context_seconds,
+                                 data=data_label, method=self.method_name,
+                                 signed=bool(getattr(self.method, "signed", True)))
+
+    def _check_range(self, stack: FrameStack, frames: range, context, T_star) -> None:
         if frames.start < 1:
             raise AvoXaiError("frame 0 has no previous frame to pair with; start the range at 1 or later")
-        if stack.frames.start != 0 or stack.frames.step != 1 or stack.frames.stop < frames.stop:
+        if (stack.frames.step != 1 or stack.frames.stop < frames.stop
+                or stack.frames.start > frames.start - 1):
             raise AvoXaiError("the frame stack must hold consecutive frames from frame 0 through the range "
                               "(recurrent context); load it with range(0, END)")
-        if s.target_name == "loss" and T_star is None:
+        if stack.frames.start != 0 and (context is None or stack.hash_seed is None):
+            raise AvoXaiError("a frame stack that starts after frame 0 needs the recurrent context at its start "
+                              "and the hash seed of the frames before it (a shard window); load it with "
+                              "range(0, END)")
+        if self.settings.target_name == "loss" and T_star is None:
             raise AvoXaiError(f"target 'loss' needs ground truth, and sequence {stack.sequence.seq} has none; "
                               "choose another --target")
-        t0 = time.perf_counter()
+
+    def explain_iter(self, stack: FrameStack, frames: range, context: RecurrentContext | None = None,
+                     T_star: dict[int, torch.Tensor] | None = None, cache=None,
+                     progress: bool = True) -> Iterator[FrameAttribution]:
+        """The attributions of ``frames`` one at a time, each put in ``cache`` as it is made, so a
+        caller that writes them out holds one frame's maps at a time (long runs, shards)."""
+        self._check_range(stack, frames, context, T_star)
         context = context or self.context(stack)
-        result = AttributionResult(model=self.name, arch=self.ckpt.arch, checkpoint_sha256=self.ckpt.sha256 or "",
-                                   seq=stack.sequence.seq, target=s.target_name or "custom",
-                                   baseline=s.baseline_name or "custom", steps=s.steps,
-                                   input_size=tuple(self.ckpt.input_size), context_seconds=context.seconds,
-                                   data=data_label, method=self.method_name,
-                                   signed=bool(getattr(self.method, "signed", True)))
         with retained_heap():  # across frames too: each frame's first steps would fault again
             for t in tqdm(frames, desc=f"IG {self.name} seq {stack.sequence.seq}", unit="frame",
                           disable=not progress, leave=False):
@@ -352,15 +380,7 @@ class SequenceExplainer:
                                               baselines=self.pair_baselines(stack, t))
                     if cache is not None:
                         cache.put(self, stack, fa, t_star)
-                result.frames.append(fa)
-        result.seconds = time.perf_counter() - t0
-        result.extras = dict(self._extras)
-        message = completeness_warning(self.name, result.frames, s.warn_above)
-        if message:
-            warnings.warn(message, stacklevel=2)
-        return result
-
-
+                yield fa
 
 
 #: the engine of integrated gradients (the default method of :class:`SequenceExplainer`)

@@ -5,7 +5,8 @@ from __future__ import annotations
 
 import json
 import zipfile
-from dataclasses import asdict, dataclass, field
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -84,6 +85,39 @@ class FrameAttribution:
                    quadrature_error=float(s[6]) if len(s) > 6 else float("nan"))
 
 
+class StoredFrames(Sequence):
+    """The frames of a result in a folder (``<frame:06d>.npz``), read one at a time on access:
+    a long run holds one frame's maps, not all of them."""
+
+    def __init__(self, folder: str | Path, indices: list[int]) -> None:
+        self.folder = Path(folder)
+        self.indices = [int(t) for t in indices]
+        self._pos = {t: k for k, t in enumerate(self.indices)}
+
+    def path(self, frame: int) -> Path:
+        return self.folder / f"{frame:06d}.npz"
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def __getitem__(self, k):
+        if isinstance(k, slice):
+            return [self[i] for i in range(*k.indices(len(self)))]
+        return FrameAttribution.load(self.path(self.indices[k]))
+
+    def __iter__(self) -> Iterator[FrameAttribution]:
+        for t in self.indices:
+            yield FrameAttribution.load(self.path(t))
+
+    def get(self, frame: int) -> FrameAttribution:
+        if frame not in self._pos:
+            raise KeyError(frame)
+        return FrameAttribution.load(self.path(frame))
+
+    def __repr__(self) -> str:
+        return f"StoredFrames({self.folder}, {len(self)} frames)"
+
+
 @dataclass
 class AttributionResult:
     """Integrated gradients of one model over a frame range."""
@@ -108,6 +142,8 @@ class AttributionResult:
         return len(self.frames)
 
     def frame(self, t: int) -> FrameAttribution:
+        if isinstance(self.frames, StoredFrames):
+            return self.frames.get(t)
         for f in self.frames:
             if f.frame == t:
                 return f
@@ -124,22 +160,36 @@ class AttributionResult:
         return np.stack([f.saliency(which) for f in self.frames])
 
     def meta(self) -> dict:
-        d = asdict(self)
-        d.pop("frames")
+        d = {f: getattr(self, f) for f in self.__dataclass_fields__ if f != "frames"}
+        d["extras"] = dict(self.extras)
         d["input_size"] = list(self.input_size)
-        d["frame_indices"] = [f.frame for f in self.frames]
+        d["frame_indices"] = self.frame_indices
         return d
+
+    @property
+    def frame_indices(self) -> list[int]:
+        if isinstance(self.frames, StoredFrames):
+            return list(self.frames.indices)
+        return [f.frame for f in self.frames]
 
     def save(self, folder: str | Path) -> Path:
         folder = Path(folder)
         folder.mkdir(parents=True, exist_ok=True)
-        for f in self.frames:
-            f.save(folder / f"{f.frame:06d}.npz")
+        if isinstance(self.frames, StoredFrames):  # the files as they are, one at a time
+            import shutil
+
+            for t in self.frames.indices:
+                if self.frames.path(t).resolve() != (folder / f"{t:06d}.npz").resolve():
+                    shutil.copyfile(self.frames.path(t), folder / f"{t:06d}.npz")
+        else:
+            for f in self.frames:
+                f.save(folder / f"{f.frame:06d}.npz")
         (folder / INDEX).write_text(json.dumps(self.meta(), indent=1))
         return folder
 
     @classmethod
-    def load(cls, folder: str | Path) -> AttributionResult:
+    def load(cls, folder: str | Path, lazy: bool = False) -> AttributionResult:
+        """The result saved in ``folder``; ``lazy``: frames read from disk when used."""
         folder = Path(folder)
         index = folder / INDEX
         if not index.is_file():
@@ -151,7 +201,13 @@ class AttributionResult:
         except (ValueError, KeyError, TypeError, AttributeError) as err:
             raise ResultError(f"{index} is not an attribution index ({type(err).__name__}); rerun "
                               "avo-xai saliency") from None
-        frames = [FrameAttribution.load(folder / f"{t:06d}.npz") for t in indices]
+        if lazy:
+            missing = [t for t in indices if not (folder / f"{t:06d}.npz").is_file()]
+            if missing:
+                raise ResultError(f"{folder / f'{missing[0]:06d}.npz'} is missing; rerun avo-xai saliency")
+            frames = StoredFrames(folder, indices)
+        else:
+            frames = [FrameAttribution.load(folder / f"{t:06d}.npz") for t in indices]
         try:
             return cls(frames=frames, **meta)
         except TypeError:

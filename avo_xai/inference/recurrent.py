@@ -42,6 +42,7 @@ class RecurrentContext:
     reference: torch.Tensor  # (T, d)
     has_reference: torch.Tensor  # (T,) bool
     seconds: float
+    final_state: State = None  # the state after the last step (where the next window starts)
 
     def _row(self, frame: int) -> int:
         k = frame - self.first_frame - 1
@@ -80,11 +81,18 @@ def _model_pairs(model: VOModel, stack: FrameStack, start: int, stop: int, devic
 
 
 def run_context(model: VOModel, stack: FrameStack, batch: int = 16, progress: bool = False,
-                keep_states: bool = True) -> RecurrentContext:
+                keep_states: bool = True, initial_state: State = None) -> RecurrentContext:
     """Run ``model`` over every pair of ``stack`` (which must start at the sequence start for a
     ``sequence`` context) and keep, per frame, what its step started from (``keep_states=False``:
-    xi and the native output only, which is all that evaluation needs)."""
+    xi and the native output only, which is all that evaluation needs).
+
+    ``initial_state`` (the project's networks only): the state before the stack's first pair,
+    for a stack that starts later in the sequence (a shard's window; the steps are the same
+    one-step LSTM calls as from the start, so the states are those of the whole pass)."""
     from avo_xai.models.vonet import VONet
+
+    if initial_state is not None and not isinstance(model, VONet):
+        raise TypeError("initial_state is supported for the project's networks (VONet) only")
 
     t0 = time.perf_counter()
     n = len(stack.frames)
@@ -96,13 +104,16 @@ def run_context(model: VOModel, stack: FrameStack, batch: int = 16, progress: bo
             for a in tqdm(range(1, n, batch), desc=f"{model.arch} {stack.sequence.seq}", unit="batch",
                           disable=not progress, leave=False):
                 feats.append(model.features(_model_pairs(model, stack, a, min(a + batch, n), device)))
-            out = model.run_features(torch.cat(feats)[None], keep_states=keep_states)
+            init = None if initial_state is None else tuple(t.to(device) for t in initial_state)
+            out = model.run_features(torch.cat(feats)[None], state=init, keep_states=keep_states)
             native = out.xi[0]
             state: State = (out.h[0], out.c[0])
+            final = out.final
             reference, has_ref = torch.zeros_like(native), torch.zeros(len(native), dtype=torch.bool)
             xi = native
         elif kind == "sequence":
             native, state, reference, has_ref, xi = _sequence_pass(model, stack, device, progress)
+            final = None
         elif kind == "none":
             natives = [model.step(_model_pairs(model, stack, a, min(a + batch, n), device), None)[0]
                        for a in range(1, n, batch)]
@@ -110,10 +121,12 @@ def run_context(model: VOModel, stack: FrameStack, batch: int = 16, progress: bo
             state, reference = None, torch.zeros_like(native)
             has_ref = torch.zeros(len(native), dtype=torch.bool)
             xi = model.to_xi(native, None)
+            final = None
         else:
             native, state, reference, has_ref, xi = _window_pass(model, stack, device, batch, progress)
+            final = None
     return RecurrentContext(first_frame=stack.frames.start, state=state, native=native, xi=xi, reference=reference,
-                            has_reference=has_ref, seconds=time.perf_counter() - t0)
+                            has_reference=has_ref, seconds=time.perf_counter() - t0, final_state=final)
 
 
 def _stack_states(states: list[State]) -> State:

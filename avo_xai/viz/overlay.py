@@ -32,6 +32,45 @@ def shared_clip(maps: Iterable[np.ndarray], percentile: float = 99.0) -> float:
     return clip if clip > 0 else float(values.max(initial=0.0)) or 1.0
 
 
+class StreamingClip:
+    """:func:`shared_clip` of maps that arrive one at a time: the exact percentile from the
+    largest values only (the maps of a long run never are in memory together). numpy has no
+    streaming percentile, and an approximate one would change the colour scale with the run's
+    length; the top ``(1 - q)`` share of ``n_values`` holds every value the percentile reads."""
+
+    def __init__(self, n_values: int, percentile: float = 99.0) -> None:
+        self.n, self.q = int(n_values), float(percentile)
+        pos = self.q / 100.0 * (self.n - 1)
+        self._k = min(self.n, int(np.ceil(self.n - pos)) + 1)  # ranks from the top that matter
+        self._top = np.empty(0, np.float32)
+        self._seen = 0
+        self._max = 0.0
+
+    def add(self, m: np.ndarray) -> None:
+        v = np.asarray(m, np.float32).ravel()
+        self._seen += v.size
+        if v.size:
+            self._max = max(self._max, float(v.max()))
+        both = np.concatenate([self._top, v])
+        if both.size > self._k:
+            both = np.partition(both, both.size - self._k)[both.size - self._k:]
+        self._top = both
+
+    def value(self) -> float:
+        if self._seen != self.n:
+            raise ValueError(f"StreamingClip expected {self.n} values and saw {self._seen}")
+        if self.n == 0:
+            return 1.0
+        top = np.sort(self._top)  # ascending: top[j] is the value at rank n - k + j
+        pos = self.q / 100.0 * (self.n - 1)
+        lo = int(np.floor(pos))
+        frac = pos - lo
+        a = float(top[lo - (self.n - len(top))])
+        b = float(top[min(lo + 1, self.n - 1) - (self.n - len(top))])
+        clip = a + (b - a) * frac
+        return clip if clip > 0 else self._max or 1.0
+
+
 BLUE_RGB = np.array([30.0, 90.0, 255.0], np.float32)
 
 
