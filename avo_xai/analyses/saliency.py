@@ -263,6 +263,12 @@ def write_saliency(run: SaliencyRun, out, source, animation: str = "gif", which:
     from avo_xai.results import build_manifest, checkpoint_record, write_manifest
     from avo_xai.viz.overlay import write_animation, write_png
 
+    table = prediction(run)
+    if captions is None and table is not None:
+        from avo_xai.analyses.prediction import panel_caption
+
+        rows = {(r["model"], int(r["frame"])): r for _, r in table.iterrows()}
+        captions = lambda name, t: panel_caption(rows[(name, t)]) if (name, t) in rows else ""  # noqa: E731
     with atomic_dir(out) as tmp:
         for name, res in run.results.items():
             res.save(tmp / name)
@@ -308,7 +314,7 @@ def write_saliency(run: SaliencyRun, out, source, animation: str = "gif", which:
                  "methods": sorted({r.method for r in run.results.values()}),
                  "runner": run.runner, "wall_seconds": round(run.wall_seconds, 2),
                  "context": run.contexts, "shards": run.shards}
-        extra.update(_extra_manifest(run, tmp))
+        extra.update(_extra_manifest(run, tmp, table))
         manifest = build_manifest("saliency", params,
                                   checkpoints={n: checkpoint_record(c) for n, c in run.checkpoints.items()},
                                   data={"source": source.label, "root": str(source.root),
@@ -325,8 +331,27 @@ def write_saliency(run: SaliencyRun, out, source, animation: str = "gif", which:
     return Path(out)
 
 
-def _extra_manifest(run: SaliencyRun, folder: Path) -> dict:
+def prediction(run: SaliencyRun):
+    """The models' estimates of every frame against the ground truth (NaN without it), one
+    table for all models, from the estimates the shards returned."""
+    import pandas as pd
+
+    from avo_xai.analyses.prediction import prediction_table
+
+    parts = [prediction_table(run.xi[name], run.sequence, run.frames, name) for name in run.models
+             if run.xi.get(name)]
+    return pd.concat(parts, ignore_index=True) if parts else None
+
+
+def _extra_manifest(run: SaliencyRun, folder: Path, table) -> dict:
     """What the prediction beside the explanation adds to a result: ``prediction.csv`` (the
     models' estimates against the ground truth) and banners for models used on data unlike
     their training data."""
-    return {}
+    from avo_xai.analyses.prediction import out_of_distribution
+
+    if table is None:
+        return {"banners": []}
+    table.to_csv(folder / "prediction.csv", index=False)
+    banners = [b for name in run.models
+               if (b := out_of_distribution(run.checkpoints[name], run.data_label, table, name=name))]
+    return {"banners": banners}

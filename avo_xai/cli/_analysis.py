@@ -24,6 +24,8 @@ def open_sequence(source, seq: str, camera: str | None, frame_range: str | None,
     from avo_xai.data.kitti import KittiOdometry
 
     sequence = KittiOdometry(source.root).sequence(seq, camera=camera)
+    if frame_range is not None and frame_range.strip().lower() == "all":
+        frame_range = None
     frames = sequence.frames(frame_range)
     if frames.start == 0:
         if len(frames) < 2:

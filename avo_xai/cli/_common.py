@@ -69,3 +69,26 @@ models_option = click.option(
 device_option = click.option(
     "--device", default="auto", show_default=True, metavar="DEVICE",
     help="cpu, cuda, cuda:N, or auto (CUDA when present).")
+
+
+def cluster_options(fn):
+    """``--workers``, ``--ray-address`` and ``--shard-frames`` (saliency, consistency)."""
+    for opt in reversed([
+        click.option("--workers", type=int, default=None, metavar="N",
+                     help="Run the shards on a local Ray cluster of N worker processes "
+                          "(pip install 'avo-xai[cluster]')."),
+        click.option("--ray-address", default=None, metavar="ADDR",
+                     help="Run the shards on the running Ray cluster at ADDR (ray start --head prints it); "
+                          "the data and the cache folder must be at the same paths on every node."),
+        click.option("--shard-frames", type=click.IntRange(1, 100000), default=None, metavar="N",
+                     help="Frames per shard (default 25). The number of workers does not change the results; another shard size changes only float rounding."),
+    ]):
+        fn = opt(fn)
+    return fn
+
+
+def open_runner(workers, ray_address, device):
+    """The runner of the cluster options (serial without them); close it when done."""
+    from avo_xai.cluster import make_runner
+
+    return make_runner(workers, ray_address, device=str(device) if device is not None else None)

@@ -7,9 +7,11 @@ from pathlib import Path
 import click
 
 from avo_xai.cli._common import (
+    cluster_options,
     device_option,
     kitti_root_option,
     models_option,
+    open_runner,
     parse_seqs,
     resolve_data,
     split_list,
@@ -60,14 +62,16 @@ def ig_options(fn):
 
 
 @click.command()
-@click.option("--seq", required=True, help="Sequence id, e.g. 07.")
-@click.option("--frames", "frame_range", default=None, help="START:END (END exclusive), e.g. 100:150.")
+@click.option("--seq", required=True, help="Sequence id, a list 03,05 or a range 00-10 (one result folder each).")
+@click.option("--frames", "frame_range", default=None,
+              help="START:END (END exclusive), e.g. 100:150, or all (the default).")
 @models_option
 @device_option
 @kitti_root_option
 @click.option("--camera", default=None, help="Camera folder (default: image_2 if present, else image_0).")
 @ig_options
 @method_option
+@cluster_options
 @click.option("--trust", "with_trust", is_flag=True,
               help="Also run the trust checks (avo-xai trust) and link them from the report.")
 @click.option("--map", "which", type=click.Choice(["combined", "prev", "cur", "signed"]), default="combined",
@@ -75,34 +79,47 @@ def ig_options(fn):
                                       "blue: less).")
 @click.option("--animation", type=click.Choice(["gif", "mp4"]), default="gif", show_default=True)
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=None,
-              help="Result folder (default: runs/saliency-SEQ-START-END).")
+              help="Result folder (default: runs/saliency-SEQ-START-END); with several sequences, the folder "
+                   "that holds one result folder per sequence.")
 def saliency(seq, frame_range, models, device, kitti_root, camera, target, baseline, steps, tolerance, max_steps,
-             no_cache, method, with_trust, which, animation, out) -> None:
+             no_cache, method, workers, ray_address, shard_frames, with_trust, which, animation, out) -> None:
     """Which pixels of both input frames drive each model's pose estimate."""
     from avo_xai._device import resolve_device
+    from avo_xai.attribution.engine import IGSettings
+    from avo_xai.cli._analysis import load_models
+    from avo_xai.cli._output import check_result_out
+
+    dev = resolve_device(device)
+    seqs = parse_seqs(seq)
+    if out is not None and len(seqs) == 1:  # before anything runs (the built-in data may need rendering first)
+        check_result_out(out, "saliency", kitti_root, models)
+    source = resolve_data(kitti_root, seqs)
+    settings = IGSettings(target=target, baseline=baseline, steps=steps, tolerance=tolerance, max_steps=max_steps)
+    runner = open_runner(workers, ray_address, dev)
+    try:
+        # on a cluster the workers put the models on the device; the driver keeps them on the CPU
+        loaded = load_models(split_list(models, "--models"), dev if runner.kind == "serial" else "cpu")
+        for seq_id in seqs:
+            _saliency_of(seq_id, source, loaded, settings, runner, dev, frame_range, camera, models, kitti_root,
+                         no_cache, method, shard_frames, with_trust, which, animation, out, len(seqs) > 1)
+    finally:
+        runner.close()
+
+
+def _saliency_of(seq_id, source, loaded, settings, runner, dev, frame_range, camera, models, kitti_root, no_cache,
+                 method, shard_frames, with_trust, which, animation, out, several) -> None:
     from avo_xai.analyses.saliency import run_saliency, write_saliency
     from avo_xai.attribution.cache import AttributionCache
-    from avo_xai.attribution.engine import IGSettings
-    from avo_xai.cli._analysis import (
-        builtin_segmentation,
-        echo_moving_share,
-        load_models,
-        open_sequence,
-    )
+    from avo_xai.attribution.shards import SHARD_FRAMES
+    from avo_xai.cli._analysis import builtin_segmentation, echo_moving_share, open_sequence
     from avo_xai.cli._output import check_result_out
     from avo_xai.errors import AvoXaiError
 
-    dev = resolve_device(device)
-    if out is not None:  # before anything runs (the built-in data may need rendering first)
+    sequence, frames = open_sequence(source, seq_id, camera, frame_range, settings.target_name)
+    name = f"saliency-{seq_id}-{frames.start}-{frames.stop}"
+    if out is None or several:
+        out = (Path("runs") if out is None else Path(out)) / name if several or out is None else out
         check_result_out(out, "saliency", kitti_root, models)
-    (seq_id,) = parse_seqs(seq)[:1]
-    source = resolve_data(kitti_root, [seq_id])
-    sequence, frames = open_sequence(source, seq_id, camera, frame_range, target)
-    if out is None:
-        out = Path("runs") / f"saliency-{seq_id}-{frames.start}-{frames.stop}"
-        check_result_out(out, "saliency", kitti_root, models)
-    loaded = load_models(split_list(models, "--models"), dev)
-    settings = IGSettings(target=target, baseline=baseline, steps=steps, tolerance=tolerance, max_steps=max_steps)
     segmentation = builtin_segmentation(sequence)
     labels = None
     if method == "feature_ablation":
@@ -111,7 +128,8 @@ def saliency(seq, frame_range, models, device, kitti_root, camera, target, basel
                               "use avo-xai consistency --seg-masks DIR --method feature_ablation")
         labels = segmentation.labels
     run = run_saliency(loaded, sequence, frames, settings, cache=None if no_cache else AttributionCache(),
-                       data_label=source.label, method=method, labels=labels)
+                       data_label=source.label, method=method, labels=labels, runner=runner,
+                       shard_frames=shard_frames or SHARD_FRAMES, device=str(dev))
     trust = None
     if with_trust:
         from avo_xai.analyses.trust import TrustSettings, run_trust
@@ -121,16 +139,19 @@ def saliency(seq, frame_range, models, device, kitti_root, camera, target, basel
     write_saliency(run, out, source, animation=animation, which=which, segmentation=segmentation, trust=trust)
     echo_moving_share(out)
     for name, res in run.results.items():
-        c = sorted(f.completeness for f in res.frames)
-        cover = sorted(f.covered_share for f in res.frames)
-        quality = (f", completeness median {c[len(c) // 2]:.3f}, max {c[-1]:.3f}" if res.method == "ig" else "")
+        comp = res.completeness_table()
+        c, cover = comp["completeness"], comp["covered_share"]
+        quality = f", completeness median {c.median():.3f}, max {c.max():.3f}" if res.method == "ig" else ""
         click.echo(f"{name}: {len(res.frames)} frames by {res.method} in {run.seconds[name]:.1f} s "
                    f"({run.seconds[name] / len(res.frames):.2f} s/frame){quality}; F(x) - F(baseline) covers "
-                   f"{100 * cover[len(cover) // 2]:.0f}% of F(x) (median)")
-    if tolerance is not None:
-        q = [f.quadrature_error for r in run.results.values() for f in r.frames if f.quadrature_error == f.quadrature_error]
-        click.echo(f"--tolerance {tolerance:g} bounded both the completeness error and the quadrature error "
-                   f"(n against n/2 steps; worst {max(q, default=float('nan')):.2g})")
+                   f"{100 * cover.median():.0f}% of F(x) (median)")
+        if settings.tolerance is not None:
+            q = comp["quadrature_error"].dropna()
+            click.echo(f"--tolerance {settings.tolerance:g} bounded both the completeness error and the quadrature "
+                       f"error (n against n/2 steps; worst {q.max() if len(q) else float('nan'):.2g})")
+    if runner.kind != "serial":
+        click.echo(f"{len(run.shards)} shards on {runner.workers} Ray workers in {run.wall_seconds:.1f} s "
+                   f"({len(frames) * len(run.models) / max(run.wall_seconds, 1e-9):.2f} frames/s)")
     if run.cache_hits:
         click.echo(f"{run.cache_hits} frames came from the attribution cache")
     click.echo(f"wrote {out}/report.html")

@@ -1,0 +1,269 @@
+"""Sharded attribution (issue 16): shard starts from one forward pass equal the whole pass, a
+run on a local Ray cluster of two workers equals the serial run, a worker killed mid-run has
+its shard retried with every frame once, and a rerun after an interrupted driver recomputes
+nothing that was finished."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from avo_xai.analyses.saliency import run_saliency
+from avo_xai.attribution.cache import AttributionCache
+from avo_xai.attribution.engine import IGSettings
+from avo_xai.attribution.result import AttributionResult, StoredFrames
+from avo_xai.attribution.shards import plan_context, plan_shards
+from avo_xai.data.kitti import KittiOdometry
+from avo_xai.inference.frames import FrameStack
+from avo_xai.inference.recurrent import run_context
+from avo_xai.models.checkpoint import load_checkpoint
+from avo_xai.viz.overlay import StreamingClip, shared_clip
+
+SETTINGS = IGSettings(steps=4, warn_above=float("inf"))  # untrained models: no completeness warnings
+
+
+def _models(tiny_checkpoints, archs=("avo", "deepvo")):
+    out = {}
+    for arch in archs:
+        ckpt = load_checkpoint(tiny_checkpoints[arch])
+        out[arch] = (ckpt.build_model(), ckpt)
+    return out
+
+
+def _maps(fa) -> np.ndarray:
+    return np.concatenate([fa.prev.ravel(), fa.cur.ravel()]).astype(np.float64)
+
+
+def _rel_l2(a, b) -> float:
+    return float(np.linalg.norm(_maps(a) - _maps(b)) / max(np.linalg.norm(_maps(a)), 1e-30))
+
+
+def test_shard_starts_equal_the_whole_forward_pass(kitti_mini, tiny_checkpoints, tmp_path):
+    """The state and running hash the context pass gives each shard are those of one pass from
+    frame 0; a second pass reads the states from the cache."""
+    model, ckpt = _models(tiny_checkpoints, ("avo",))["avo"]
+    seq = KittiOdometry(kitti_mini).sequence("06")
+    whole = FrameStack.load(seq, range(0, 16), ckpt.input_size, progress=False)
+    ctx = run_context(model, whole)
+    shards = plan_shards(["avo"], "06", range(1, 16), shard_frames=4)
+    cache = AttributionCache(tmp_path / "c")
+    plan = plan_context(model, ckpt, seq, shards, SETTINGS, cache=cache, name="avo")
+    assert plan.mode == "forward" and sorted(plan.starts) == [1, 5, 9, 13]
+    for s in shards[1:]:
+        start = plan.starts[s.start]
+        assert start.window == s.start - 1
+        want = ctx.state_before(s.start)
+        for got, ref in zip(start.state, want):
+            np.testing.assert_allclose(got, ref.numpy(), rtol=1e-6, atol=1e-7)
+        window = FrameStack.load(seq, range(start.window, s.stop), ckpt.input_size, progress=False,
+                                 hash_seed=start.hash_seed)
+        assert [window.running_hash(t) for t in s.frames] == [whole.running_hash(t) for t in s.frames]
+    again = plan_context(model, ckpt, seq, shards, SETTINGS, cache=cache, name="avo")
+    assert again.mode == "stored"
+    for k in plan.starts:
+        for a, b in zip(plan.starts[k].state or (), again.starts[k].state or ()):
+            assert np.array_equal(a, b)
+
+
+def test_shard_window_needs_its_seed(kitti_mini, tiny_checkpoints):
+    from avo_xai.attribution.engine import SequenceExplainer
+    from avo_xai.errors import AvoXaiError
+
+    model, ckpt = _models(tiny_checkpoints, ("avo",))["avo"]
+    seq = KittiOdometry(kitti_mini).sequence("06")
+    window = FrameStack.load(seq, range(4, 8), ckpt.input_size, progress=False)
+    with pytest.raises(AvoXaiError, match="hash seed"):
+        SequenceExplainer(model, ckpt, SETTINGS).explain(window, range(5, 8), progress=False)
+
+
+def test_streaming_clip_is_the_percentile_of_all_maps():
+    rng = np.random.default_rng(3)
+    for q in (0.0, 50.0, 99.0, 99.9, 100.0):
+        maps = [rng.gamma(0.4, size=rng.integers(2, 40, size=2)).astype(np.float32) for _ in range(7)]
+        acc = StreamingClip(sum(m.size for m in maps), q)
+        for m in maps:
+            acc.add(m)
+        assert acc.value() == pytest.approx(shared_clip(maps, q), rel=1e-6)
+    with pytest.raises(ValueError, match="expected"):
+        StreamingClip(10).value()
+
+
+@pytest.mark.xdist_group("ray")
+def test_distributed_run_equals_serial(kitti_mini, tiny_checkpoints, tmp_path):
+    """Two Ray workers, shards of three frames over two models: the same maps, values and
+    estimates as the serial run of the same settings (one thread each, as Ray's workers)."""
+    pytest.importorskip("ray")
+    from avo_xai.cluster import RayRunner, SerialRunner
+
+    torch.set_num_threads(1)
+    models = _models(tiny_checkpoints)
+    seq = KittiOdometry(kitti_mini).sequence("06")
+    frames = range(1, 12)
+    serial = run_saliency(models, seq, frames, SETTINGS, progress=False, runner=SerialRunner(), shard_frames=3)
+    runner = RayRunner(workers=2)
+    try:
+        dist = run_saliency(models, seq, frames, SETTINGS, progress=False, runner=runner, shard_frames=3)
+    finally:
+        runner.close()
+    assert len({s["pid"] for s in dist.shards}) == 2  # both workers took shards
+    assert {s["pid"] for s in dist.shards}.isdisjoint({os.getpid()})
+    for name in models:
+        a, b = serial.results[name], dist.results[name]
+        assert isinstance(b.frames, StoredFrames) and b.frame_indices == list(frames)
+        for fa, fb in zip(a.frames, b.frames):
+            assert fa.frame == fb.frame and _rel_l2(fa, fb) <= 1e-6
+            assert fa.f_input == pytest.approx(fb.f_input, rel=1e-6, abs=1e-9)
+        for t in frames:
+            np.testing.assert_allclose(serial.xi[name][t], dist.xi[name][t], rtol=1e-6, atol=1e-8)
+    assert sorted(t for s in dist.shards for t in s["computed"]) == sorted(list(frames) * 2)
+
+
+def _cli_env(cache: Path) -> dict:
+    env = dict(os.environ, AVO_XAI_CACHE=str(cache), OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
+    env.pop("PYTEST_XDIST_WORKER", None)
+    return env
+
+
+def _saliency_cmd(kitti_mini, tiny_checkpoints, out, *extra) -> list[str]:
+    models = f"{tiny_checkpoints['avo']},{tiny_checkpoints['deepvo']}"
+    return [sys.executable, "-m", "avo_xai.cli.main", "saliency", "--seq", "06", "--frames", "1:16", "--kitti-root",
+            str(kitti_mini), "--models", models, "--steps", "96", "--shard-frames", "3", "--out", str(out), *extra]
+
+
+def _cached_frames(cache: Path) -> int:
+    return sum(1 for p in (cache / "attributions").rglob("*.npz") if "states" not in p.parts)
+
+
+def _wait_for(cond, proc, timeout=240.0):
+    t0 = time.time()
+    while time.time() - t0 < timeout:
+        if cond():
+            return True
+        if proc.poll() is not None:
+            return False
+        time.sleep(0.05)
+    return False
+
+
+def _shards(out: Path) -> list[dict]:
+    return json.loads((out / "manifest.json").read_text())["shards"]
+
+
+def _check_every_frame_once(out: Path) -> None:
+    models = json.loads((out / "manifest.json").read_text())["models"]
+    assert len(models) == 2
+    for name in models:
+        res = AttributionResult.load(out / name)
+        assert [f.frame for f in res.frames] == list(range(1, 16))
+    shards = _shards(out)
+    done = sorted((s["model"], t) for s in shards for t in s["computed"] + s["cached"])
+    assert done == sorted((m, t) for m in models for t in range(1, 16))  # each frame once
+
+
+@pytest.mark.slow
+def test_rerun_after_killed_driver_recomputes_nothing_finished(kitti_mini, tiny_checkpoints, tmp_path):
+    cache, out = tmp_path / "cache", tmp_path / "out"
+    cmd = _saliency_cmd(kitti_mini, tiny_checkpoints, out)
+    proc = subprocess.Popen(cmd, env=_cli_env(cache), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        assert _wait_for(lambda: _cached_frames(cache) >= 7, proc), proc.stderr.read().decode()[-2000:]
+        proc.send_signal(signal.SIGKILL)
+    finally:
+        proc.wait()
+    assert not out.exists()  # nothing half-written
+    finished = _cached_frames(cache)
+    assert 7 <= finished < 30
+    done = subprocess.run(cmd, env=_cli_env(cache), capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr[-2000:]
+    shards = _shards(out)
+    cached = sum(len(s["cached"]) for s in shards)
+    assert cached == finished  # every frame finished before the kill came from the cache
+    assert sum(len(s["computed"]) for s in shards) == 30 - finished
+    _check_every_frame_once(out)
+    assert f"{finished} frames came from the attribution cache" in done.stdout
+
+
+def _task_pids(name: str = "ray::run_shard") -> list[int]:
+    pids = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                if (d / "cmdline").read_bytes().replace(b"\0", b" ").startswith(name.encode()):
+                    pids.append(int(d.name))
+            except OSError:
+                pass
+    return pids
+
+
+@pytest.mark.slow
+@pytest.mark.xdist_group("ray")
+def test_worker_killed_mid_run_is_retried(kitti_mini, tiny_checkpoints, tmp_path):
+    """SIGKILL to a worker process running a shard: Ray reruns the task, the frames that shard
+    finished before it died come from the cache, and every frame is in the result once."""
+    pytest.importorskip("ray")
+    cache, out = tmp_path / "cache", tmp_path / "out"
+    cmd = _saliency_cmd(kitti_mini, tiny_checkpoints, out, "--workers", "2")
+    proc = subprocess.Popen(cmd, env=_cli_env(cache), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    killed = None
+    try:
+        # a worker that is running a shard and has finished at least one of its frames
+        assert _wait_for(lambda: _task_pids() and _cached_frames(cache) >= 2, proc), proc.stderr.read()[-2000:]
+        killed = _task_pids()[0]
+        os.kill(killed, signal.SIGKILL)
+        stdout, stderr = proc.communicate(timeout=400)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, stderr[-2000:]
+    assert "2 Ray workers" in stdout
+    _check_every_frame_once(out)
+    assert killed not in {s["pid"] for s in _shards(out)}  # the killed attempt reported nothing
+
+
+def test_workers_without_ray_is_one_line(monkeypatch, tmp_path):
+    from avo_xai.cluster import make_runner
+    from avo_xai.errors import AvoXaiError
+
+    monkeypatch.setitem(sys.modules, "ray", None)
+    with pytest.raises(AvoXaiError, match=r"pip install 'avo-xai\[cluster\]'"):
+        make_runner(workers=2)
+    with pytest.raises(AvoXaiError, match="--workers 0"):
+        make_runner(workers=0)
+
+
+def test_saliency_over_a_list_of_sequences_and_all_frames(kitti_mini, tiny_checkpoints, tmp_path, capsys):
+    import shutil
+
+    from avo_xai.cli.main import main
+
+    root = tmp_path / "kitti"
+    shutil.copytree(kitti_mini, root)
+    seqs = root / "sequences"
+    shutil.copytree(seqs / "06", seqs / "07")
+    for f in sorted((seqs / "07" / "image_0").glob("*.png"))[6:]:
+        f.unlink()
+    (seqs / "07" / "times.txt").write_text("".join(f"{0.1 * k:.6e}\n" for k in range(6)))
+    if (root / "poses" / "06.txt").is_file():
+        lines = (root / "poses" / "06.txt").read_text().splitlines()[:6]
+        (root / "poses" / "07.txt").write_text("\n".join(lines) + "\n")
+    out = tmp_path / "runs"
+    try:
+        main(["saliency", "--seq", "06-07", "--frames", "all", "--kitti-root", str(root), "--models",
+              str(tiny_checkpoints["avo"]), "--steps", "2", "--no-cache", "--out", str(out)])
+    except SystemExit as e:
+        assert e.code in (0, None), capsys.readouterr().err
+    name = json.loads((out / "saliency-06-1-16" / "manifest.json").read_text())["models"][0]
+    seq6 = AttributionResult.load(out / "saliency-06-1-16" / name)
+    seq7 = AttributionResult.load(out / "saliency-07-1-6" / name)
+    assert seq6.frame_indices == list(range(1, 16)) and seq7.frame_indices == list(range(1, 6))
+    assert seq6.seq == "06" and seq7.seq == "07"
