@@ -19,7 +19,7 @@ from avo_xai.errors import ResultError
 MANIFEST = "manifest.json"
 # every kind of folder avo-xai writes with a manifest; only these may be replaced by a new run
 # (``report`` is the folder of PNG sheets of ``avo-xai report --format png``)
-RESULT_KINDS = ("saliency", "loss", "consistency", "evaluate", "report", "trust", "scenarios")
+RESULT_KINDS = ("saliency", "loss", "consistency", "evaluate", "report", "trust", "scenarios", "segment")
 PACKAGES = ("torch", "captum", "numpy", "pandas", "opencv-python-headless", "matplotlib", "onnxruntime",
             "onnx", "jinja2", "click")
 

@@ -15,6 +15,7 @@ from avo_xai.cli._common import (
     split_list,
 )
 from avo_xai.cli.saliency_cmd import ig_options, method_option
+from avo_xai.cli.segment_cmd import segmenter_options
 
 
 @click.command()
@@ -25,6 +26,10 @@ from avo_xai.cli.saliency_cmd import ig_options, method_option
               show_default=True)
 @click.option("--resize-masks", is_flag=True,
               help="Accept masks of another aspect ratio than the frames and stretch them (nearest neighbour).")
+@click.option("--segmenter", default=None, metavar="MODEL",
+              help="Make the masks with this transformers segmentation model (a save_pretrained folder or hub "
+                   "name), as avo-xai segment does, instead of --seg-masks.")
+@segmenter_options("--segmenter-class-map", "--segmenter-size")
 @click.option("--seq", default="07", show_default=True, help="Sequence id.")
 @click.option("--frames", "frame_range", default="100:150", show_default=True, help="START:END (END exclusive).")
 @models_option
@@ -34,8 +39,9 @@ from avo_xai.cli.saliency_cmd import ig_options, method_option
 @ig_options
 @method_option
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=None)
-def consistency(seg_masks, class_map, mask_encoding, resize_masks, seq, frame_range, models, device, kitti_root,
-                camera, target, baseline, steps, tolerance, max_steps, no_cache, method, out) -> None:
+def consistency(seg_masks, class_map, mask_encoding, resize_masks, segmenter, segmenter_class_map, segmenter_size,
+                seq, frame_range, models, device, kitti_root, camera, target, baseline, steps, tolerance, max_steps,
+                no_cache, method, out) -> None:
     """Attribution mass per category and frame, top-category timelines, stability summary."""
     from avo_xai._device import resolve_device
     from avo_xai.analyses.consistency import run_consistency, write_consistency
@@ -48,7 +54,7 @@ def consistency(seg_masks, class_map, mask_encoding, resize_masks, seq, frame_ra
 
     dev = resolve_device(device)
 
-    inputs = (kitti_root, models, seg_masks, class_map)
+    inputs = (kitti_root, models, seg_masks, class_map, segmenter, segmenter_class_map)
     if out is not None:  # before anything runs (the built-in data may need rendering first)
         check_result_out(out, "consistency", *inputs)
     (seq_id,) = parse_seqs(seq)[:1]
@@ -57,8 +63,17 @@ def consistency(seg_masks, class_map, mask_encoding, resize_masks, seq, frame_ra
     if out is None:
         out = Path("runs") / f"consistency-{seq_id}-{frames.start}-{frames.stop}"
         check_result_out(out, "consistency", *inputs)
+    seg_origin = None
+    if segmenter is not None:  # masks of frames t-1 and t from the model, cached (see avo-xai segment)
+        from avo_xai.cli.segment_cmd import masks_from_segmenter
+
+        seg_masks, seg_origin = masks_from_segmenter(segmenter, segmenter_class_map, segmenter_size, dev, sequence,
+                                                     range(frames.start - 1, frames.stop), seg_masks, class_map)
+        class_map, mask_encoding = None, "ids"
     segmentation = SegmentationSource.for_sequence(sequence, seg_masks, class_map, mask_encoding,
                                                    resize_masks=resize_masks)
+    if seg_origin is not None:
+        segmentation.origin = seg_origin
     segmentation.require([frames.start - 1, *frames])
     segmentation.labels(frames.start, (8, 8))  # decode one mask now: unknown labels fail before IG runs
     loaded = load_models(split_list(models, "--models"), dev)

@@ -26,7 +26,9 @@ COMMANDS: dict[str, str] = {
     "saliency": "avo_xai.cli.saliency_cmd:saliency",
     "loss": "avo_xai.cli.loss_cmd:loss",
     "consistency": "avo_xai.cli.consistency_cmd:consistency",
+    "segment": "avo_xai.cli.segment_cmd:segment",
     "trust": "avo_xai.cli.trust_cmd:trust",
+    "scenarios": "avo_xai.cli.scenarios_cmd:scenarios",
     "report": "avo_xai.cli.report_cmd:report",
     "demo": "avo_xai.cli.demo_cmd:demo",
 }
