@@ -246,14 +246,25 @@ def _moving(folder: Path, origin: str) -> list[Section]:
 
 
 def _saliency(folder: Path, m: dict, compact: bool) -> list[Section]:
+    from avo_xai.report.frame_viewer import ANIMATION_BUDGET, per_frame_table, prediction_sections, viewer_section
+
     p = _parameters(folder, m, "seq", "frames", "target", "baseline", "steps", "clip_percentile", "clip_value")
     comp = _csv(folder, "completeness.csv")
+    banners = m.get("banners", [])
+    if not isinstance(banners, list) or not all(isinstance(b, str) for b in banners):
+        raise ResultError(f"{folder / MANIFEST} has a 'banners' entry that is not a list of sentences; {_RERUN}")
     anim = next(iter(sorted(folder.glob("saliency.*"))), None)
     figs = _figure_sections(folder)
+    anim_links = []
     if anim is not None and not compact:
-        mime = "image/gif" if anim.suffix == ".gif" else "video/mp4"
-        figs.append(Figure(f"data:{mime};base64," + base64.b64encode(anim.read_bytes()).decode("ascii"),
-                           f"animation of frames {p['frames']}"))
+        size = anim.stat().st_size
+        if size <= ANIMATION_BUDGET:
+            mime = "image/gif" if anim.suffix == ".gif" else "video/mp4"
+            figs.append(Figure(f"data:{mime};base64," + base64.b64encode(anim.read_bytes()).decode("ascii"),
+                               f"animation of frames {p['frames']}"))
+        else:  # a long run's animation stays a file beside the report, which stays small
+            anim_links.append((f"animation of frames {p['frames']} ({anim.name}, {size / 1e6:.0f} MB, beside this "
+                               "report)", anim.name))
     methods = m.get("methods") or ["ig"]
     ig = methods == ["ig"]
     agg = {"completeness": ["median", "max"]} if ig else {}
@@ -275,7 +286,10 @@ def _saliency(folder: Path, m: dict, compact: bool) -> list[Section]:
         Section(f"Saliency: sequence {p['seq']}, frames {p['frames']}", text=[
             f"{what} of {p['target']} with the {p['baseline']} baseline, {p['steps']} steps. {colour} upsampled "
             f"to the native frame size; one colour scale (the {p['clip_percentile']:g}th percentile, "
-            f"{p['clip_value']:.3g}) is shared by every frame and model."], figures=figs),
+            f"{p['clip_value']:.3g}) is shared by every frame and model."], figures=figs, links=anim_links,
+            banners=banners),
+        *([] if compact else [viewer_section(folder)]),
+        *prediction_sections(folder, compact),
         *_moving(folder, m.get("moving_origin", "")),
         *linked_trust(folder),
         Section("Completeness and coverage", text=[
@@ -283,7 +297,8 @@ def _saliency(folder: Path, m: dict, compact: bool) -> list[Section]:
             "error; raise --steps or pass --tolerance). Covered share: (F(x) - F(baseline)) / F(x), the part of "
             "the output that the attribution explains at all; the rest is what the baseline pair already gives "
             "(through the recurrent state, for instance; the static baseline leaves only the motion)."],
-            notes=comp_notes, tables=[table(summary, index=False)] + ([] if compact else [table(comp, index=False)])),
+            notes=comp_notes, tables=[table(summary, index=False)] + ([] if compact else
+                                                                      [per_frame_table(comp, "completeness.csv")])),
         Section("Timings", tables=[table(timings, index=False)]),
         _provenance(m),
     ]

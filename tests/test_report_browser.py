@@ -1,0 +1,146 @@
+"""The saliency report in a real headless browser (Debian's Chromium through playwright; no
+browser is ever downloaded): the page loads without console errors, the slider, the buttons,
+the arrow keys, the map toggle and the frame links select what they should, and a report that
+references its panels loads them from the files beside it."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+from avo_xai.report import frame_viewer
+from avo_xai.report.html import render_report
+from avo_xai.report.sections import sections
+
+from test_frame_viewer import FRAMES, add_viewer_files, copy_result, saliency_run
+
+pytestmark = pytest.mark.xdist_group("browser")
+
+CHROMIUM = Path("/usr/bin/chromium")
+ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",
+        "--disable-sync", "--no-first-run", "--disable-quic"]
+
+
+def _unavailable(reason: str):
+    """Skip without a browser, except where CI demands the browser test (AVO_XAI_REQUIRE_BROWSER=1)."""
+    if os.environ.get("AVO_XAI_REQUIRE_BROWSER") == "1":
+        pytest.fail(f"{reason}, and AVO_XAI_REQUIRE_BROWSER=1 requires the browser test (apt-get install chromium)")
+    pytest.skip(reason)
+
+
+@pytest.fixture(scope="module")
+def browser():
+    if not CHROMIUM.is_file():
+        _unavailable(f"{CHROMIUM} is missing")
+    try:
+        from playwright.sync_api import sync_playwright
+    except ImportError:
+        _unavailable("playwright is not installed")
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path=str(CHROMIUM), args=ARGS, headless=True)
+        yield b
+        b.close()
+
+
+@pytest.fixture(scope="module")
+def reports(tiny_checkpoints, kitti_mini, tmp_path_factory) -> dict[str, Path]:
+    """One result folder with two reports: panels embedded, and panels referenced as files."""
+    root = tmp_path_factory.mktemp("browser")
+    run = saliency_run(tiny_checkpoints, kitti_mini, root / "run")
+    folder = add_viewer_files(copy_result(run, root / "sal"))
+    (folder / "report.html").unlink()
+    embedded = render_report(folder / "report.html", "embedded", sections(folder))
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(frame_viewer, "EMBED_BUDGET", 0)
+        files = render_report(folder / "report-files.html", "files", sections(folder))
+    return {"embedded": embedded, "files": files}
+
+
+def _open(browser, path: Path, hash_: str = ""):
+    page = browser.new_page()
+    problems: list[str] = []
+    page.on("console", lambda m: problems.append(f"console {m.type}: {m.text}") if m.type == "error" else None)
+    page.on("pageerror", lambda e: problems.append(f"page error: {e}"))
+    page.goto(path.as_uri() + hash_)
+    page.wait_for_selector(".fv-label")
+    return page, problems
+
+
+def _loaded(page) -> None:
+    """Wait until the viewer's image has decoded (naturalWidth > 0)."""
+    page.wait_for_function("() => { const i = document.querySelector('.fv-image');"
+                           " return i.complete && i.naturalWidth > 0; }", timeout=10_000)
+
+
+def test_embedded_report_browses_every_frame(browser, reports):
+    page, problems = _open(browser, reports["embedded"])
+    label, img = page.locator(".fv-label"), page.locator(".fv-image")
+    try:
+        assert label.text_content() == f"frame {FRAMES[0]} (1 of {len(FRAMES)})"
+        _loaded(page)
+        first = img.get_attribute("src")
+        assert first.startswith("data:image/jpeg;base64,")
+        # the slider (all frames, by index)
+        slider = page.locator(".fv-slider")
+        assert slider.get_attribute("max") == str(len(FRAMES) - 1)
+        slider.fill("2")
+        assert label.text_content().startswith(f"frame {FRAMES[2]} ")
+        third = img.get_attribute("src")
+        assert third != first and page.url.endswith(f"#frame-{FRAMES[2]}")
+        # the arrow keys with the focus on the page, and the buttons
+        page.locator("h1").click()
+        page.keyboard.press("ArrowRight")
+        assert label.text_content().startswith(f"frame {FRAMES[3]} ")
+        assert img.get_attribute("src") not in (first, third)
+        page.keyboard.press("ArrowLeft")
+        page.keyboard.press("ArrowLeft")
+        assert label.text_content().startswith(f"frame {FRAMES[1]} ")
+        page.locator(".fv-next").click()
+        assert label.text_content().startswith(f"frame {FRAMES[2]} ") and img.get_attribute("src") == third
+        # the map toggle: the same frame, the signed panel
+        page.check("input.fv-map[value=signed]")
+        assert label.text_content().startswith(f"frame {FRAMES[2]} ")
+        signed = img.get_attribute("src")
+        assert signed.startswith("data:image/jpeg") and signed != third
+        _loaded(page)
+        page.check("input.fv-map[value=combined]")
+        assert img.get_attribute("src") == third
+        # this frame's rows under the panel: one per model
+        assert page.locator(".fv-table tbody tr").count() == 2
+        # a frame link of a per-frame table (far below) selects its frame and brings the viewer into view
+        for _ in range(2):
+            page.locator(f'a[href="#frame-{FRAMES[4]}"]').last.click()
+            assert label.text_content().startswith(f"frame {FRAMES[4]} ")
+            assert abs(page.evaluate("document.querySelector('.frame-viewer').getBoundingClientRect().top")) < 50
+            page.locator(".fv-prev").click()
+            assert label.text_content().startswith(f"frame {FRAMES[3]} ")
+        # the banner is shown at the top
+        assert page.locator(".banner").first.is_visible()
+        assert problems == []
+    finally:
+        page.close()
+
+
+def test_referencing_report_loads_panels_from_files_beside_it(browser, reports):
+    page, problems = _open(browser, reports["files"], f"#frame-{FRAMES[3]}")  # a link into the report
+    img = page.locator(".fv-image")
+    try:
+        assert page.locator(".fv-label").text_content().startswith(f"frame {FRAMES[3]} ")
+        assert img.get_attribute("src") == f"panels/{FRAMES[3]:06d}.png"
+        _loaded(page)
+        width = page.evaluate("document.querySelector('.fv-image').naturalWidth")
+        import cv2
+
+        assert width == cv2.imread(str(reports["files"].parent / "panels" / f"{FRAMES[3]:06d}.png")).shape[1]
+        page.locator(".fv-slider").fill("0")
+        assert img.get_attribute("src") == f"panels/{FRAMES[0]:06d}.png"
+        _loaded(page)
+        page.check("input.fv-map[value=signed]")
+        assert img.get_attribute("src") == f"panels-signed/{FRAMES[0]:06d}.png"
+        _loaded(page)
+        assert page.locator(".fv-status").text_content() == ""
+        assert problems == []
+    finally:
+        page.close()
