@@ -275,3 +275,48 @@ def write_trust(result: TrustResult, out, source) -> Path:
                       f"{result.frames.start}:{result.frames.stop}", sections(tmp),
                       subtitle=f"{', '.join(result.models)} on {source.label}")
     return Path(out)
+
+
+def _trust_task(model, ckpt, name, data_root, seq, camera, frames, settings, trust, labels, cache_root, device):
+    """The trust checks of one model (a runner task: a worker process or a cluster node)."""
+    from avo_xai.attribution.cache import AttributionCache
+    from avo_xai.data.kitti import KittiOdometry
+
+    if device is not None:
+        model = model.to(device)
+    sequence = KittiOdometry(data_root).sequence(seq, camera=camera)
+    cache = AttributionCache(cache_root) if cache_root is not None else None
+    return run_trust({name: (model, ckpt)}, sequence, frames, settings, trust, labels=labels, cache=cache,
+                     progress=False)
+
+
+def merge_trust(parts: list[TrustResult], order: list[str]) -> TrustResult:
+    """One result of the per-model results of :func:`run_trust_distributed`, models in ``order``."""
+    parts = sorted(parts, key=lambda r: order.index(next(iter(r.checkpoints))))
+    out = TrustResult(seq=parts[0].seq, frames=parts[0].frames, settings=parts[0].settings, trust=parts[0].trust)
+    for p in parts:
+        for attr in ("attributions", "curves", "sanity", "memory", "checkpoints", "seconds"):
+            getattr(out, attr).update(getattr(p, attr))
+    frames_ = [p.faithfulness for p in parts if len(p.faithfulness)]
+    scores = [p.scores for p in parts if len(p.scores)]
+    if frames_:
+        out.faithfulness = pd.concat(frames_, ignore_index=True)
+        out.scores = pd.concat(scores, ignore_index=True)
+    return out
+
+
+def run_trust_distributed(runner, models: dict, sequence, frames: range, settings: IGSettings = IGSettings(),
+                          trust: TrustSettings = TrustSettings(), labels=None, cache=None,
+                          device: str | None = None) -> TrustResult:
+    """:func:`run_trust` with one task per model on ``runner`` (:mod:`avo_xai.cluster`); the
+    checks of each model are those of the serial run."""
+    from avo_xai.attribution.shards import light_checkpoint
+
+    args = [(runner.share(model), light_checkpoint(ckpt), name, str(sequence.dataset.root), sequence.seq,
+             sequence.camera, frames, settings, trust, labels, None if cache is None else str(cache.root), device)
+            for name, (model, ckpt) in models.items()]
+    parts = list(runner.map(_trust_task, args, weights=[len(frames)] * len(args),
+                            desc=f"trust seq {sequence.seq} ({runner.workers} workers)"))
+    merged = merge_trust(parts, list(models))
+    merged.checkpoints = {n: c for n, (_, c) in models.items()}  # the records with their paths
+    return merged

@@ -42,10 +42,15 @@ from avo_xai.cli.saliency_cmd import ig_options
               help="ROAD (noisy linear imputation) curves on every N-th frame; plain ones on all.")
 @click.option("--no-memory", is_flag=True, help="Skip the memory attribution.")
 @click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--workers", type=int, default=None, metavar="N",
+              help="Check the models in parallel on a local Ray cluster of N worker processes, one task a model "
+                   "(pip install 'avo-xai[cluster]').")
+@click.option("--ray-address", default=None, metavar="ADDR", help="Run the tasks on the Ray cluster at ADDR.")
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Result folder (default: runs/trust-SEQ-START-END).")
 def trust(seq, frame_range, models, methods, device, kitti_root, camera, target, baseline, steps, tolerance,
-          max_steps, no_cache, sanity_frames, sanity_steps, patch, curve_steps, n_random, road_every, no_memory, seed, out) -> None:
+          max_steps, no_cache, sanity_frames, sanity_steps, patch, curve_steps, n_random, road_every, no_memory, seed,
+          workers, ray_address, out) -> None:
     """Trust checks of each model's explanations: trust.csv, curves and report.html."""
     from avo_xai._device import resolve_device
     from avo_xai.analyses.trust import TrustSettings, run_trust, write_trust
@@ -66,7 +71,10 @@ def trust(seq, frame_range, models, methods, device, kitti_root, camera, target,
     if out is None:
         out = Path("runs") / f"trust-{seq_id}-{frames.start}-{frames.stop}"
         check_result_out(out, "trust", kitti_root, models)
-    loaded = load_models(split_list(models, "--models"), dev)
+    from avo_xai.cli._common import open_runner
+
+    runner = open_runner(workers, ray_address, dev)
+    loaded = load_models(split_list(models, "--models"), dev if runner.kind == "serial" else "cpu")
     labels = None
     if "feature_ablation" in method_list:
         segmentation = builtin_segmentation(sequence)
@@ -83,8 +91,17 @@ def trust(seq, frame_range, models, methods, device, kitti_root, camera, target,
                        n_random=n_random, road_every=road_every, memory=not no_memory, seed=seed)
     from avo_xai.attribution.cache import AttributionCache
 
-    result = run_trust(loaded, sequence, frames, settings, ts, labels=labels,
-                       cache=None if no_cache else AttributionCache())
+    cache = None if no_cache else AttributionCache()
+    try:
+        if runner.kind == "serial":
+            result = run_trust(loaded, sequence, frames, settings, ts, labels=labels, cache=cache)
+        else:
+            from avo_xai.analyses.trust import run_trust_distributed
+
+            result = run_trust_distributed(runner, loaded, sequence, frames, settings, ts, labels=labels,
+                                           cache=cache, device=str(dev))
+    finally:
+        runner.close()
     write_trust(result, out, source)
     table = result.table()
     for (model, method), g in table.groupby(["model", "method"], sort=False):
