@@ -37,7 +37,7 @@ def _direct(image: np.ndarray, solve: np.ndarray) -> np.ndarray:
     ys, xs = np.nonzero(solve)
     index = -np.ones((h, w), np.int64)
     index[ys, xs] = np.arange(len(ys))
-    rows, cols, vals = [], [], []
+    rows, cols = [], []
     rhs = np.zeros((len(ys), image.shape[0]))
     degree = np.zeros(len(ys))
     for dy in (-1, 0, 1):

@@ -17,7 +17,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from avo_xai.attribution.cache import AttributionCache
 from avo_xai.attribution.engine import IGSettings, completeness_warning

@@ -374,26 +374,13 @@ def sheet_columns(run: ScenarioRun, which: str = "combined") -> list:
     return cols
 
 
-def _downscaled_png(png: bytes, factor: float) -> bytes:
-    """A PNG resized by ``factor`` (area interpolation), re-encoded."""
-    img = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)
-    if factor >= 1.0:
-        return png
-    small = cv2.resize(img, (max(1, round(img.shape[1] * factor)), max(1, round(img.shape[0] * factor))),
-                       interpolation=cv2.INTER_AREA)
-    ok, buf = cv2.imencode(".png", small)
-    if not ok:
-        raise OSError("could not encode the scenario sheet as PNG")
-    return buf.tobytes()
-
-
 def write_scenarios(run: ScenarioRun, out, source, which: str = "combined", dpi: int = 300) -> Path:
     """The scenarios result folder: scenarios.csv, predictions.csv, prediction_summary.csv, the
     sheet as scenarios.png (``dpi``), the error timeline, each model's attributions, manifest
     and a self-contained report.html."""
     from avo_xai._fs import atomic_dir
     from avo_xai.analyses.prediction import prediction_summary
-    from avo_xai.report.html import Figure, Section, figure_to_png, key_values, png_data_uri, render_report, table
+    from avo_xai.report.html import figure_to_png, render_report
     from avo_xai.results import build_manifest, checkpoint_record, write_manifest
     from avo_xai.viz.prediction_plot import error_timeline
     from avo_xai.viz.scenario_sheet import scenario_sheet
@@ -414,12 +401,10 @@ def write_scenarios(run: ScenarioRun, out, source, which: str = "combined", dpi:
                                    f"{s.baseline_name} baseline, one colour scale (p{CLIP_PERCENTILE:g})")
         sheet_png = figure_to_png(fig, dpi=dpi)
         (tmp / "scenarios.png").write_bytes(sheet_png)
-        sheet_uri = png_data_uri(_downscaled_png(sheet_png, 110 / dpi))  # the page needs no print resolution
         marks = [x.frame for x in run.scenarios if x.found]
         timeline = error_timeline(run.predictions, marks=marks, title=f"sequence {seq}, frames 1:{max(marks) + 1}")
         timeline_png = figure_to_png(timeline, dpi=110)
         (tmp / "errors.png").write_bytes(timeline_png)
-        timeline_uri = png_data_uri(timeline_png)
         params = {"seq": seq, "frames": f"{run.frames.start}:{run.frames.stop}", "camera": run.sequence.camera,
                   "min_gap": run.min_gap, "map": which, "clip_percentile": CLIP_PERCENTILE, "dpi": dpi,
                   **s.to_dict()}
@@ -433,31 +418,10 @@ def write_scenarios(run: ScenarioRun, out, source, which: str = "combined", dpi:
                                          "timings": {n: round(v, 2) for n, v in run.seconds.items()},
                                          "cache_hits": run.cache_hits})
         write_manifest(tmp, manifest)
-        missing = [f"{x.title}: not found ({x.reason})" for x in run.scenarios if not x.found]
-        shown = scen[["kind", "frame", "score", "reason"] + [c for c in scen.columns
-                                                             if c.endswith(("_speed_error_m", "_yaw_error_deg"))]]
-        sections = [
-            Section("Scenarios", text=[
-                "The six kinds of the paper's attribution figure, found from the ground-truth motion, the exposure and "
-                "the moving-object masks; red is |attribution|, on one colour scale over every panel. Each overlay is "
-                "captioned with the model's estimate, the ground truth and the error of that frame (speed in m a "
-                "frame, yaw rate in deg a frame, positive to the right)."],
-                notes=list(run.banners.values()) + missing,
-                figures=[Figure(sheet_uri, f"sequence {seq}: the scenario sheet (scenarios.png at {dpi} dpi)")],
-                tables=[table(shown, "scenarios (score: saturated share, yaw rate, largest |yaw rate| over the window "
-                                     "or moving-object area share)", index=False)]),
-            Section("The prediction beside its explanation", text=[
-                "Where the estimate is wrong, the map explains a wrong pose: the models' per-frame speed against the "
-                "ground truth and their errors, frames 1 through the last scenario frame (dotted: the scenario "
-                "frames)."],
-                figures=[Figure(timeline_uri, "per-frame speed and errors")],
-                tables=[table(summary, "per model", index=False)]),
-            Section("Parameters and provenance", tables=[
-                key_values(params, "parameters"),
-                key_values({f"{n} checkpoint": f"{c.path} (sha256 {c.sha256})" for n, c in run.checkpoints.items()}
-                           | {"data": source.label, "command": manifest["command"]}, "provenance")]),
-        ]
-        render_report(tmp / "report.html", f"Scenarios: sequence {seq}", sections, subtitle=subtitle)
+        # the report is rebuilt from the folder alone, as `avo-xai report --from` does
+        from avo_xai.report.sections import sections
+
+        render_report(tmp / "report.html", f"Scenarios: sequence {seq}", sections(tmp), subtitle=subtitle)
     return Path(out)
 
 

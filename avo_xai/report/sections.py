@@ -25,7 +25,7 @@ from avo_xai.results import MANIFEST, read_manifest
 from avo_xai.viz.plots import image_sheet, loss_figure, timeline_figure
 from avo_xai.viz.trajectories import plot_trajectories
 
-KINDS = ("saliency", "loss", "consistency", "evaluate", "trust")
+KINDS = ("saliency", "loss", "consistency", "evaluate", "trust", "scenarios")
 
 
 _RERUN = "rerun the command that wrote the folder"
@@ -165,6 +165,8 @@ def _figures(folder: Path, m: dict) -> list[tuple[str, object]]:
         out.append(("timeline", timeline_figure(top, colors, title=f"top salient category, sequence {seq}")))
     elif kind == "trust":
         out.extend(trust_figures(folder))
+    elif kind == "scenarios":
+        out.append(("scenario_sheet", image_sheet([("", _image(folder / "scenarios.png"))], width_in=12.0)))
     elif kind == "evaluate":
         for gt_file in sorted((folder / "gt").glob("*.txt")):
             seq = gt_file.stem
@@ -186,7 +188,7 @@ def sections(folder: str | Path, compact: bool = False) -> list[Section]:
     folder = Path(folder)
     m = read_manifest(folder, KINDS)
     builder = {"saliency": _saliency, "loss": _loss, "consistency": _consistency, "evaluate": _evaluate,
-               "trust": _trust}[m["kind"]]
+               "trust": _trust, "scenarios": _scenarios}[m["kind"]]
     try:
         return builder(folder, m, compact)
     except AvoXaiError:
@@ -300,6 +302,46 @@ def _saliency(folder: Path, m: dict, compact: bool) -> list[Section]:
             notes=comp_notes, tables=[table(summary, index=False)] + ([] if compact else
                                                                       [per_frame_table(comp, "completeness.csv")])),
         Section("Timings", tables=[table(timings, index=False)]),
+        _provenance(m),
+    ]
+
+
+def _png_uri(path: Path, width: int | None = None) -> str:
+    """A PNG of the folder as a data URI, shrunk to ``width`` pixels (a print-resolution sheet
+    in a page)."""
+    img = cv2.imread(str(path))
+    if img is None:
+        raise ResultError(f"{path} is not a readable image; {_RERUN}")
+    if width is not None and img.shape[1] > width:
+        img = cv2.resize(img, (width, round(img.shape[0] * width / img.shape[1])), interpolation=cv2.INTER_AREA)
+    ok, buf = cv2.imencode(".png", img)
+    return png_data_uri(buf.tobytes())
+
+
+def _scenarios(folder: Path, m: dict, compact: bool) -> list[Section]:
+    p = _parameters(folder, m, "seq", "dpi")
+    scen = _csv(folder, "scenarios.csv")
+    summary = _csv(folder, "prediction_summary.csv", required=False)
+    missing = [f"{r['kind']}: not found ({r['reason']})" for _, r in scen.iterrows() if pd.isna(r["frame"])]
+    banners = [b for b in m.get("banners", []) if isinstance(b, str)] if isinstance(m.get("banners"), list) else []
+    shown = scen[[c for c in scen.columns if c in ("kind", "frame", "score", "reason")
+                  or c.endswith(("_speed_error_m", "_yaw_error_deg"))]]
+    errors = folder / "errors.png"
+    return [
+        Section(f"Scenarios: sequence {p['seq']}", banners=banners, notes=missing, text=[
+            "The six kinds of the paper's attribution figure, found from the ground-truth motion, the exposure and "
+            "the moving-object masks; red is |attribution|, on one colour scale over every panel. Each overlay is "
+            "captioned with the model's estimate, the ground truth and the error of that frame (speed in m a frame, "
+            "yaw rate in deg a frame, positive to the right)."],
+            figures=[Figure(_png_uri(folder / "scenarios.png", 1800),
+                            f"sequence {p['seq']}: the scenario sheet (scenarios.png at {p['dpi']} dpi)")],
+            tables=[table(shown, "scenarios (score: saturated share, yaw rate, largest |yaw rate| over the window or "
+                                 "moving-object area share)", index=False)]),
+        Section("The prediction beside its explanation", text=[
+            "Where the estimate is wrong, the map explains a wrong pose: the models' per-frame speed against the "
+            "ground truth and their errors, frames 1 through the last scenario frame (dotted: the scenario frames)."],
+            figures=[Figure(_png_uri(errors), "per-frame speed and errors")] if errors.is_file() else [],
+            tables=[table(summary, "per model", index=False)] if summary is not None else []),
         _provenance(m),
     ]
 
