@@ -206,6 +206,36 @@ def _trust(path: Path, d: dict) -> list[tuple[str, str]]:
     return [(what, fig or "-")]
 
 
+def _scale(path: Path, d: dict) -> list[tuple[str, str]]:
+    rows = []
+    runs = d.get("throughput") or []
+    if runs:
+        first = runs[0]
+        steps = (d.get("settings") or {}).get("steps", "?")
+        what = (f"sharded IG of avo/small, built-in 07, {first['frames']} frames, {steps} steps, "
+                f"{first['shards']} shards: " + " / ".join(r["runner"] for r in runs))
+        fig = " / ".join(f"{r['frames_per_s']:.2f}" for r in runs) + " frames/s (" + ", ".join(
+            _ratio(r["speedup_vs_serial"]) for r in runs[1:]) + " of serial)"
+        rows.append((what, fig))
+        if all("first_shard_start_s" in r for r in runs):
+            rows.append(("same runs: seconds before the first shard starts; driver overhead per shard after it",
+                         " / ".join(f"{r['first_shard_start_s']:.2f}" for r in runs) + " s; " +
+                         " / ".join(f"{r['overhead_per_shard_after_start_s']:.3f}" for r in runs) + " s"))
+    mem = [r for r in d.get("memory") or [] if "frames" in r]
+    if mem:
+        for code in dict.fromkeys(r["code"] for r in mem):
+            pts = sorted((r["frames"], r["peak_rss_mb"]) for r in mem if r["code"] == code)
+            slopes = [r for r in d["memory"] if r.get("code") == code and "slope_mb_per_frame" in r]
+            what = f"peak memory of `avo-xai saliency`, avo/small, built-in 07, {code}: " + " / ".join(
+                f"{n}" for n, _ in pts) + " frames"
+            fig = " / ".join(f"{m:.0f}" for _, m in pts) + " MB"
+            if slopes:
+                fig += "; " + ", ".join(f"{r['slope_mb_per_frame']:.2f} MB a frame from {r['from_frames']} to "
+                                        f"{r['to_frames']}" for r in slopes)
+            rows.append((what, fig))
+    return rows or _generic(path, d)
+
+
 def _generic(path: Path, d: dict) -> list[tuple[str, str]]:
     """A file of a kind this script does not know: its first top-level numbers."""
     nums = [(k, v) for k, v in d.items() if isinstance(v, (int, float)) and not isinstance(v, bool)]
@@ -218,6 +248,7 @@ READERS: dict[str, Callable[[Path, dict], list[tuple[str, str]]]] = {
     "train_bench": _train,
     "road_bench": _road,
     "ig_bench": _ig,
+    "scale_bench": _scale,
 }
 
 

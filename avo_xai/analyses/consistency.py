@@ -150,11 +150,16 @@ def write_consistency(result: ConsistencyResult, run, out, source, segmentation)
         moving_summary(per_frame).to_csv(tmp / "moving_share_summary.csv", index=False)
         moving_differences(per_frame).to_csv(tmp / "moving_share_differences.csv", index=False)
         params = {"seq": result.seq, "frames": f"{run.frames.start}:{run.frames.stop}", **run.settings.to_dict()}
+        from avo_xai.analyses.saliency import prediction, prediction_extras
+
+        extra = {"origin": result.origin, "moving_origin": segmentation.moving_origin, "notes": result.notes,
+                 "cache_hits": run.cache_hits, "computed_frames": run.computed, "models": run.models,
+                 "runner": run.runner, "wall_seconds": round(run.wall_seconds, 2), "context": run.contexts,
+                 "shards": run.shards}
+        extra.update(prediction_extras(run, tmp, prediction(run)))  # prediction.csv and the banners
         write_manifest(tmp, build_manifest(
             "consistency", params, checkpoints={n: checkpoint_record(c) for n, c in run.checkpoints.items()},
-            data={"source": source.label, "root": str(source.root), "masks": result.origin},
-            extra={"origin": result.origin, "moving_origin": segmentation.moving_origin,
-                   "notes": result.notes, "cache_hits": run.cache_hits, "models": run.models}))
+            data={"source": source.label, "root": str(source.root), "masks": result.origin}, extra=extra))
         for name, fig in figures(tmp):
             (tmp / f"{name}.png").write_bytes(figure_to_png(fig, dpi=150))
         render_report(tmp / "report.html", f"Consistency: sequence {result.seq}", sections(tmp), subtitle=source.label)

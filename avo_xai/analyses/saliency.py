@@ -124,7 +124,7 @@ def run_saliency(models: dict[str, tuple[VONet, Checkpoint]], sequence: KittiSeq
     maps go to ``workdir`` (default: a temporary folder removed with the run) as they come."""
     from avo_xai.cluster import SerialRunner
 
-    t_run = time.perf_counter()
+    t_run, t_wall = time.perf_counter(), time.time()
     runner = runner or SerialRunner()
     serial = isinstance(runner, SerialRunner)
     owner = _TemporaryFolder() if workdir is None else None
@@ -167,7 +167,9 @@ def run_saliency(models: dict[str, tuple[VONet, Checkpoint]], sequence: KittiSeq
         records.append({"model": name, "frames": f"{report.shard.start}:{report.shard.stop}",
                         "computed": report.computed, "cached": report.cached, "seconds": round(report.seconds, 3),
                         "context_seconds": round(report.context_seconds, 3), "pid": report.pid,
-                        "host": report.host})
+                        "host": report.host, "started": round(report.started - t_wall, 3),
+                        "finished": round(report.finished - t_wall, 3),
+                        "received": round(time.time() - t_wall, 3)})
     results = {}
     for name, (model, ckpt) in models.items():
         proto = _record(model, ckpt, name, settings, method, sequence.seq, data_label)
@@ -177,7 +179,8 @@ def run_saliency(models: dict[str, tuple[VONet, Checkpoint]], sequence: KittiSeq
         proto.context_seconds = plans[name].seconds
         proto.extras = extras[name]
         results[name] = proto
-        message = completeness_warning(name, list(proto.frames), settings.warn_above) if proto.method == "ig" else None
+        message = (completeness_warning(name, [_scalars(f) for f in proto.frames], settings.warn_above)
+                   if proto.method == "ig" else None)
         if message:
             warnings.warn(message, stacklevel=2)
     records.sort(key=lambda r: (list(models).index(r["model"]), int(r["frames"].split(":")[0])))
@@ -188,6 +191,14 @@ def run_saliency(models: dict[str, tuple[VONet, Checkpoint]], sequence: KittiSeq
                       runner={**runner.describe(), "shard_frames": shard_frames, "shards": len(shards)},
                       wall_seconds=time.perf_counter() - t_run)
     return run
+
+
+def _scalars(fa):
+    """A frame's numbers without its maps (a run's warnings must not hold every frame's maps)."""
+    import dataclasses
+
+    empty = np.zeros((0, 0, 0), np.float32)
+    return dataclasses.replace(fa, prev=empty, cur=empty)
 
 
 class _TemporaryFolder:
@@ -313,7 +324,7 @@ def write_saliency(run: SaliencyRun, out, source, animation: str = "gif", which:
                  "methods": sorted({r.method for r in run.results.values()}),
                  "runner": run.runner, "wall_seconds": round(run.wall_seconds, 2),
                  "context": run.contexts, "shards": run.shards}
-        extra.update(_extra_manifest(run, tmp, table))
+        extra.update(prediction_extras(run, tmp, table))
         manifest = build_manifest("saliency", params,
                                   checkpoints={n: checkpoint_record(c) for n, c in run.checkpoints.items()},
                                   data={"source": source.label, "root": str(source.root),
@@ -342,7 +353,7 @@ def prediction(run: SaliencyRun):
     return pd.concat(parts, ignore_index=True) if parts else None
 
 
-def _extra_manifest(run: SaliencyRun, folder: Path, table) -> dict:
+def prediction_extras(run: SaliencyRun, folder: Path, table) -> dict:
     """What the prediction beside the explanation adds to a result: ``prediction.csv`` (the
     models' estimates against the ground truth) and banners for models used on data unlike
     their training data."""

@@ -412,7 +412,7 @@ def write_scenarios(run: ScenarioRun, out, source, which: str = "combined", dpi:
                                   checkpoints={n: checkpoint_record(c) for n, c in run.checkpoints.items()},
                                   data={"source": source.label, "root": str(source.root),
                                         "native_size": list(run.sequence.image_size)},
-                                  extra={"models": run.models, "banners": run.banners,
+                                  extra={"models": run.models, "banners": list(run.banners.values()),
                                          "scenarios": [{"kind": x.kind, "frame": x.frame, "reason": x.reason}
                                                        for x in run.scenarios],
                                          "timings": {n: round(v, 2) for n, v in run.seconds.items()},

@@ -3,6 +3,7 @@ moving objects from the built-in ground truth or, lacking it, the vehicle and pe
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from pathlib import Path
 
 import cv2
@@ -15,6 +16,8 @@ from avo_xai.errors import DataError
 
 #: Cityscapes categories whose classes can move (car, truck, bus, ..., person, rider)
 MOVABLE_CATEGORIES = ("vehicle", "human")
+#: decoded masks kept at a time
+MASK_CACHE = 16
 
 
 class SegmentationSource:
@@ -32,7 +35,9 @@ class SegmentationSource:
         self.dynamic_folder = dynamic_folder
         self.resize_masks = resize_masks
         self.notes: list[str] = []
-        self._cache: dict[tuple[int, tuple[int, int]], np.ndarray] = {}
+        # decoded masks of the last few frames (each is read for two pairs); bounded, so a long
+        # run does not keep every frame's mask
+        self._cache: OrderedDict[tuple[int, tuple[int, int]], np.ndarray] = OrderedDict()
 
     @classmethod
     def for_sequence(cls, sequence, seg_masks: str | Path | None = None, class_map: str | Path | None = None,
@@ -72,6 +77,9 @@ class SegmentationSource:
             if mask.source_size != self.frame_size:
                 self._check_shape(mask.path, mask.source_size)
             self._cache[key] = mask.values
+            while len(self._cache) > MASK_CACHE:
+                self._cache.popitem(last=False)
+        self._cache.move_to_end(key)
         return self._cache[key]
 
     def _check_shape(self, path: Path, source: tuple[int, int]) -> None:

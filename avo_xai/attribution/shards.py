@@ -236,6 +236,8 @@ class ShardReport:
     host: str = ""
     extras: dict = field(default_factory=dict)
     xi: dict[int, np.ndarray] = field(default_factory=dict)  # the model's estimate of each frame
+    started: float = 0.0  # wall-clock times (time.time()) of the shard on its worker
+    finished: float = 0.0
 
 
 def _frame_bytes(fa: FrameAttribution) -> bytes:
@@ -259,6 +261,7 @@ def run_shard(job: ShardJob, model) -> ShardReport:
     from avo_xai.data.kitti import KittiOdometry
 
     t0 = time.perf_counter()
+    started = time.time()
     shard = job.shard
     if job.device is not None:
         model = model.to(job.device)
@@ -294,4 +297,5 @@ def run_shard(job: ShardJob, model) -> ShardReport:
         (report.cached if fa.frame in in_cache else report.computed).append(fa.frame)
     report.extras = dict(engine._extras)
     report.seconds = time.perf_counter() - t0
+    report.started, report.finished = started, time.time()
     return report

@@ -103,6 +103,10 @@ class RayRunner:
         if gpus_per_task and resources.get("GPU", 0) < gpus_per_task:
             raise AvoXaiError(f"--device cuda asks Ray for {gpus_per_task:g} GPU a task, and the cluster has "
                               f"{resources.get('GPU', 0):g}; add GPU nodes or use --device cpu")
+        # start the worker processes and their imports (torch, the engine) now, while the
+        # driver loads models and frames, not when the first shard arrives
+        warm = ray.remote(_warm_up).options(num_cpus=1, num_gpus=gpus_per_task or 0)
+        self._warming = [warm.remote() for _ in range(self.workers)]
 
     def share(self, obj):
         return self._ray.put(obj)
@@ -140,6 +144,13 @@ class RayRunner:
         return {"runner": "ray", "workers": self.workers, "address": self.address or "local",
                 "gpus_per_task": self.gpus_per_task, "task_retries": self.retries,
                 "ray": self._ray.__version__}
+
+
+def _warm_up() -> int:
+    import avo_xai.analyses.saliency  # noqa: F401  (what every shard imports)
+    import avo_xai.attribution.shards  # noqa: F401
+
+    return os.getpid()
 
 
 def make_runner(workers: int | None = None, address: str | None = None, device: str | None = None):

@@ -252,9 +252,7 @@ def _saliency(folder: Path, m: dict, compact: bool) -> list[Section]:
 
     p = _parameters(folder, m, "seq", "frames", "target", "baseline", "steps", "clip_percentile", "clip_value")
     comp = _csv(folder, "completeness.csv")
-    banners = m.get("banners", [])
-    if not isinstance(banners, list) or not all(isinstance(b, str) for b in banners):
-        raise ResultError(f"{folder / MANIFEST} has a 'banners' entry that is not a list of sentences; {_RERUN}")
+    banners = _banners(folder, m)
     anim = next(iter(sorted(folder.glob("saliency.*"))), None)
     figs = _figure_sections(folder)
     anim_links = []
@@ -323,7 +321,7 @@ def _scenarios(folder: Path, m: dict, compact: bool) -> list[Section]:
     scen = _csv(folder, "scenarios.csv")
     summary = _csv(folder, "prediction_summary.csv", required=False)
     missing = [f"{r['kind']}: not found ({r['reason']})" for _, r in scen.iterrows() if pd.isna(r["frame"])]
-    banners = [b for b in m.get("banners", []) if isinstance(b, str)] if isinstance(m.get("banners"), list) else []
+    banners = _banners(folder, m)
     shown = scen[[c for c in scen.columns if c in ("kind", "frame", "score", "reason")
                   or c.endswith(("_speed_error_m", "_yaw_error_deg"))]]
     errors = folder / "errors.png"
@@ -371,16 +369,28 @@ def _interval_text(folder: Path, name: str) -> list[str]:
     return [INTERVALS_NOTE + " Differences between models:", *diffs] if diffs else []
 
 
+def _banners(folder: Path, m: dict) -> list[str]:
+    """The manifest's banners (a model used outside its training data), checked."""
+    banners = m.get("banners", [])
+    if not isinstance(banners, list) or not all(isinstance(b, str) for b in banners):
+        raise ResultError(f"{folder / MANIFEST} has a 'banners' entry that is not a list of sentences; {_RERUN}")
+    return banners
+
+
 def _consistency(folder: Path, m: dict, compact: bool) -> list[Section]:
+    from avo_xai.report.frame_viewer import prediction_sections
+
     p = _parameters(folder, m, "seq", "frames")
     return [
-        Section(f"Salient-category consistency: sequence {p['seq']}, frames {p['frames']}", text=[
+        Section(f"Salient-category consistency: sequence {p['seq']}, frames {p['frames']}", banners=_banners(folder, m),
+                text=[
             f"For each frame the category with the largest share of attribution mass ({m.get('origin', '')}); "
             "switches count changes of the top category between consecutive frames, entropy is that of the "
             "top-category distribution (bits).", *_interval_text(folder, "differences.csv")],
             notes=m.get("notes", []),
             figures=_figure_sections(folder), tables=[table(_csv(folder, "summary.csv"), "summary per model",
                                                             index=False)]),
+        *prediction_sections(folder, compact),
         *_moving(folder, m.get("moving_origin", "")),
         Section("Mean share, area share and density per category", tables=[table(_csv(folder, "category_means.csv"),
                                                                                   index=False)]),
