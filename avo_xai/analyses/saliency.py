@@ -96,7 +96,7 @@ class SaliencyRun:
         for name, res in self.results.items():
             title = f"{name}  ({res.method}, {self.settings.target_name}, {self.settings.baseline_name} baseline)"
             if captions and captions.get(name):
-                title = f"{title}  {captions[name]}"
+                title = f"{title}\n{captions[name]}"
             tiles.append((title, draw(rgb, res.frame(frame).saliency(which), clip)))
         return side_by_side(tiles)
 

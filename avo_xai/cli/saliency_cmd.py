@@ -142,9 +142,10 @@ def _saliency_of(seq_id, source, loaded, settings, runner, dev, frame_range, cam
         comp = res.completeness_table()
         c, cover = comp["completeness"], comp["covered_share"]
         quality = f", completeness median {c.median():.3f}, max {c.max():.3f}" if res.method == "ig" else ""
-        click.echo(f"{name}: {len(res.frames)} frames by {res.method} in {run.seconds[name]:.1f} s "
-                   f"({run.seconds[name] / len(res.frames):.2f} s/frame){quality}; F(x) - F(baseline) covers "
-                   f"{100 * cover.median():.0f}% of F(x) (median)")
+        computed = sum(len(s["computed"]) for s in run.shards if s["model"] == name)
+        click.echo(f"{name}: {len(res.frames)} frames by {res.method} ({computed} computed) in "
+                   f"{run.seconds[name]:.1f} s ({run.seconds[name] / len(res.frames):.2f} s/frame){quality}; "
+                   f"F(x) - F(baseline) covers {100 * cover.median():.0f}% of F(x) (median)")
         if settings.tolerance is not None:
             q = comp["quadrature_error"].dropna()
             click.echo(f"--tolerance {settings.tolerance:g} bounded both the completeness error and the quadrature "

@@ -100,16 +100,22 @@ def signed_overlay(rgb: np.ndarray, signed: np.ndarray, clip: float, strength: f
     return _blend(rgb, signed, clip, strength, desaturate, signed=True)
 
 
-def label_image(rgb: np.ndarray, text: str, height: int = 22) -> np.ndarray:
-    """Add a caption strip above an RGB image."""
-    strip = np.full((height, rgb.shape[1], 3), 255, np.uint8)
-    cv2.putText(strip, text, (6, height - 7), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (20, 20, 20), 1, cv2.LINE_AA)
+def label_image(rgb: np.ndarray, text: str, height: int = 22, lines: int | None = None) -> np.ndarray:
+    """Add a caption strip above an RGB image, a line of ``height`` pixels for each line of
+    ``text`` (at least ``lines``)."""
+    parts = text.split("\n")
+    n = max(len(parts), lines or 1)
+    strip = np.full((height * n, rgb.shape[1], 3), 255, np.uint8)
+    for k, line in enumerate(parts):
+        cv2.putText(strip, line, (6, height * (k + 1) - 7), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (20, 20, 20), 1,
+                    cv2.LINE_AA)
     return np.vstack([strip, rgb])
 
 
 def side_by_side(panels: Sequence[tuple[str, np.ndarray]], gap: int = 6) -> np.ndarray:
     """Captioned RGB panels in a row (AVO | DeepVO ...), padded to one height."""
-    captioned = [label_image(img, title) for title, img in panels]
+    lines = max(title.count("\n") + 1 for title, _ in panels)
+    captioned = [label_image(img, title, lines=lines) for title, img in panels]
     h = max(p.shape[0] for p in captioned)
     out = []
     for k, p in enumerate(captioned):
