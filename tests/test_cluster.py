@@ -267,3 +267,13 @@ def test_saliency_over_a_list_of_sequences_and_all_frames(kitti_mini, tiny_check
     seq7 = AttributionResult.load(out / "saliency-07-1-6" / name)
     assert seq6.frame_indices == list(range(1, 16)) and seq7.frame_indices == list(range(1, 6))
     assert seq6.seq == "06" and seq7.seq == "07"
+
+
+@pytest.mark.parametrize("command", ["loss", "trust", "scenarios", "segment"])
+def test_single_sequence_commands_refuse_a_list(command, capsys):
+    from avo_xai.cli.main import main
+
+    extra = ["--segmenter", "x"] if command == "segment" else []
+    assert main([command, "--seq", "03-05", *extra]) == 1
+    err = capsys.readouterr().err
+    assert f"avo-xai {command} runs one sequence at a time" in err and len(err.strip().splitlines()) == 1

@@ -92,3 +92,13 @@ def open_runner(workers, ray_address, device):
     from avo_xai.cluster import make_runner
 
     return make_runner(workers, ray_address, device=str(device) if device is not None else None)
+
+
+def one_seq(text: str, command: str) -> str:
+    """The single sequence of a command that runs one at a time; a list is a one-line error
+    rather than a silent choice of its first id."""
+    seqs = parse_seqs(text)
+    if len(seqs) != 1:
+        raise AvoXaiError(f"--seq {text}: avo-xai {command} runs one sequence at a time; run it once per sequence "
+                          "(saliency and consistency take lists)")
+    return seqs[0]

@@ -10,7 +10,6 @@ from avo_xai.cli._common import (
     device_option,
     kitti_root_option,
     models_option,
-    parse_seqs,
     resolve_data,
     split_list,
 )
@@ -47,7 +46,9 @@ def loss(seq, frame_range, models, device, kitti_root, camera, seg_masks, class_
     inputs = (kitti_root, models, seg_masks, class_map)
     if out is not None:  # before anything runs (the built-in data may need rendering first)
         check_result_out(out, "loss", *inputs)
-    (seq_id,) = parse_seqs(seq)[:1]
+    from avo_xai.cli._common import one_seq
+
+    seq_id = one_seq(seq, "loss")
     source = resolve_data(kitti_root, [seq_id])
     sequence, frames = open_sequence(source, seq_id, camera, frame_range)
     if out is None:

@@ -12,7 +12,6 @@ from avo_xai.cli._common import (
     device_option,
     kitti_root_option,
     models_option,
-    parse_seqs,
     resolve_data,
     split_list,
 )
@@ -53,7 +52,9 @@ def scenarios(seq, frame_range, models, device, kitti_root, camera, seg_masks, c
     inputs = (kitti_root, models, seg_masks, class_map)
     if out is not None:  # before anything runs (the built-in data may need rendering first)
         check_result_out(out, "scenarios", *inputs)
-    (seq_id,) = parse_seqs(seq)[:1]
+    from avo_xai.cli._common import one_seq
+
+    seq_id = one_seq(seq, "scenarios")
     source = resolve_data(kitti_root, [seq_id])
     sequence, frames = open_sequence(source, seq_id, camera, frame_range, target)
     if out is None:

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import click
 
-from avo_xai.cli._common import device_option, kitti_root_option, parse_seqs, resolve_data
+from avo_xai.cli._common import device_option, kitti_root_option, resolve_data
 
 
 def parse_size(ctx, param, value):
@@ -60,7 +60,9 @@ def segment(seq, frame_range, kitti_root, camera, segmenter, segmenter_class_map
     inputs = (kitti_root, None, segmenter, segmenter_class_map)
     if out is not None:
         check_result_out(out, MANIFEST_KIND, *inputs)
-    (seq_id,) = parse_seqs(seq)[:1]
+    from avo_xai.cli._common import one_seq
+
+    seq_id = one_seq(seq, "segment")
     source = resolve_data(kitti_root, [seq_id])
     sequence = KittiOdometry(source.root).sequence(seq_id, camera=camera)
     frames = sequence.frames(frame_range)

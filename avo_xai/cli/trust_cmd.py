@@ -11,7 +11,6 @@ from avo_xai.cli._common import (
     device_option,
     kitti_root_option,
     models_option,
-    parse_seqs,
     resolve_data,
     split_list,
 )
@@ -65,7 +64,9 @@ def trust(seq, frame_range, models, methods, device, kitti_root, camera, target,
         make_method(m)  # unknown names fail before anything runs
     if out is not None:
         check_result_out(out, "trust", kitti_root, models)
-    (seq_id,) = parse_seqs(seq)[:1]
+    from avo_xai.cli._common import one_seq
+
+    seq_id = one_seq(seq, "trust")
     source = resolve_data(kitti_root, [seq_id])
     sequence, frames = open_sequence(source, seq_id, camera, frame_range, target)
     if out is None:
