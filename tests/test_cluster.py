@@ -277,3 +277,23 @@ def test_single_sequence_commands_refuse_a_list(command, capsys):
     assert main([command, "--seq", "03-05", *extra]) == 1
     err = capsys.readouterr().err
     assert f"avo-xai {command} runs one sequence at a time" in err and len(err.strip().splitlines()) == 1
+
+
+def test_shards_with_a_motion_baseline_equal_one_pass(kitti_mini, tiny_checkpoints):
+    """A frame-K baseline reads K frames before a shard's first pair: its window holds them, and
+    the maps equal those of one explain over the whole stack (up to the float16 of the files)."""
+    from avo_xai.attribution.engine import SequenceExplainer
+    from avo_xai.cluster import SerialRunner
+
+    torch.set_num_threads(1)
+    model, ckpt = _models(tiny_checkpoints, ("avo",))["avo"]
+    seq = KittiOdometry(kitti_mini).sequence("06")
+    settings = IGSettings(steps=4, baseline="frame-3", warn_above=float("inf"))
+    frames = range(4, 14)
+    sharded = run_saliency({"avo": (model, ckpt)}, seq, frames, settings, progress=False, runner=SerialRunner(),
+                           shard_frames=3).results["avo"]
+    whole = FrameStack.load(seq, range(0, 14), ckpt.input_size, progress=False)
+    ref = SequenceExplainer(model, ckpt, settings, name="avo").explain(whole, frames, progress=False)
+    for a, b in zip(ref.frames, sharded.frames):
+        assert a.frame == b.frame and _rel_l2(a, b) <= 2e-3
+        assert a.f_baseline == pytest.approx(b.f_baseline, rel=1e-5, abs=1e-7)
