@@ -9,8 +9,10 @@ from avo_xai.errors import AvoXaiError
 DEVICE_HELP = "cpu, cuda, cuda:N, or auto (CUDA when present)."
 
 
-def resolve_device(text: str | None) -> torch.device:
-    """The device named by ``text``; a CUDA device that this machine lacks is a one-line error."""
+def resolve_device(text: str | None, here: bool = True) -> torch.device:
+    """The device named by ``text``; a CUDA device that this machine lacks is a one-line error.
+    ``here=False``: the device of other machines (a Ray cluster's nodes), which this one need not
+    have; the cluster's runner checks its GPUs instead."""
     text = (text or "auto").strip().lower()
     if text == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
@@ -22,6 +24,8 @@ def resolve_device(text: str | None) -> torch.device:
         return device
     if device.type != "cuda":
         raise AvoXaiError(f"--device {text}: avo-xai runs on cpu or cuda; give {DEVICE_HELP}")
+    if not here:
+        return device
     if not torch.cuda.is_available():
         raise AvoXaiError(f"--device {text}: this machine has no CUDA device (torch {torch.__version__}, "
                           f"built {'with' if torch.version.cuda else 'without'} CUDA); use --device cpu")

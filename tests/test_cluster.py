@@ -109,9 +109,13 @@ def test_distributed_run_equals_serial(kitti_mini, tiny_checkpoints, tmp_path):
     seq = KittiOdometry(kitti_mini).sequence("06")
     frames = range(1, 12)
     serial = run_saliency(models, seq, frames, SETTINGS, progress=False, runner=SerialRunner(), shard_frames=3)
+    from avo_xai.errors import AvoXaiError
+
     runner = RayRunner(workers=2)
     try:
         dist = run_saliency(models, seq, frames, SETTINGS, progress=False, runner=runner, shard_frames=3)
+        with pytest.raises(AvoXaiError, match="asks Ray for 1 GPU a task, and the cluster has 0"):
+            RayRunner(gpus_per_task=1.0)  # --device cuda on a cluster without GPUs
     finally:
         runner.close()
     assert len({s["pid"] for s in dist.shards}) == 2  # both workers took shards
@@ -297,3 +301,16 @@ def test_shards_with_a_motion_baseline_equal_one_pass(kitti_mini, tiny_checkpoin
     for a, b in zip(ref.frames, sharded.frames):
         assert a.frame == b.frame and _rel_l2(a, b) <= 2e-3
         assert a.f_baseline == pytest.approx(b.f_baseline, rel=1e-5, abs=1e-7)
+
+
+def test_a_remote_cluster_device_is_not_checked_here():
+    from avo_xai._device import resolve_device
+    from avo_xai.errors import AvoXaiError
+
+    if torch.cuda.is_available():
+        pytest.skip("this machine has CUDA: the local check passes either way")
+    with pytest.raises(AvoXaiError, match="no CUDA device"):
+        resolve_device("cuda")
+    assert resolve_device("cuda:1", here=False) == torch.device("cuda:1")
+    with pytest.raises(AvoXaiError, match="cpu or cuda"):
+        resolve_device("mps", here=False)

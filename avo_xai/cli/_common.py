@@ -79,7 +79,8 @@ def cluster_options(fn):
                           "(pip install 'avo-xai[cluster]')."),
         click.option("--ray-address", default=None, metavar="ADDR",
                      help="Run the shards on the running Ray cluster at ADDR (ray start --head prints it); "
-                          "the data and the cache folder must be at the same paths on every node."),
+                          "the data and the cache folder must be at the same paths on every node, and "
+                          "--device cuda asks it for a GPU a shard (auto means this machine's view)."),
         click.option("--shard-frames", type=click.IntRange(1, 100000), default=None, metavar="N",
                      help="Frames per shard (default 25). The number of workers does not change the results; another shard size changes only float rounding."),
     ]):

@@ -55,7 +55,7 @@ def consistency(seg_masks, class_map, mask_encoding, resize_masks, segmenter, se
     from avo_xai.cli._output import check_result_out
     from avo_xai.errors import AvoXaiError
 
-    dev = resolve_device(device)
+    dev = resolve_device(device, here=ray_address is None)  # a remote cluster's nodes hold the GPUs
 
     inputs = (kitti_root, models, seg_masks, class_map, segmenter, segmenter_class_map)
     seqs = parse_seqs(seq)

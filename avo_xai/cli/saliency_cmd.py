@@ -89,7 +89,7 @@ def saliency(seq, frame_range, models, device, kitti_root, camera, target, basel
     from avo_xai.cli._analysis import load_models
     from avo_xai.cli._output import check_result_out
 
-    dev = resolve_device(device)
+    dev = resolve_device(device, here=ray_address is None)  # a remote cluster's nodes hold the GPUs
     seqs = parse_seqs(seq)
     if out is not None and len(seqs) == 1:  # before anything runs (the built-in data may need rendering first)
         check_result_out(out, "saliency", kitti_root, models)

@@ -58,7 +58,7 @@ def trust(seq, frame_range, models, methods, device, kitti_root, camera, target,
     from avo_xai.cli._analysis import builtin_segmentation, load_models, open_sequence
     from avo_xai.cli._output import check_result_out
 
-    dev = resolve_device(device)
+    dev = resolve_device(device, here=ray_address is None)  # a remote cluster's nodes hold the GPUs
     method_list = split_list(methods, "--methods")
     for m in method_list:
         make_method(m)  # unknown names fail before anything runs
