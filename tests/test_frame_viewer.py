@@ -277,3 +277,20 @@ def test_long_per_frame_tables_stay_files_beside_the_report(monkeypatch):
     monkeypatch.setattr(frame_viewer, "PER_FRAME_ROWS", 2)
     linked = frame_viewer.per_frame_table(df, "completeness.csv").html
     assert '<a href="completeness.csv">' in linked and "3 rows" in linked and "#frame-" not in linked
+
+
+def test_prediction_without_a_viewer_has_no_frame_links(tmp_path):
+    """A consistency report shows the prediction but has no viewer: no #frame-N links."""
+    import pandas as pd
+
+    from avo_xai.report.frame_viewer import prediction_sections
+
+    rows = [{"model": "m", "frame": t, "est_speed_m": 1.0, "gt_speed_m": 1.1, "speed_error_m": -0.1,
+             "est_yaw_rate_deg": 0.1, "gt_yaw_rate_deg": 0.0, "yaw_error_deg": 0.1, "trans_error_m": 0.1,
+             "rot_error_deg": 0.1} for t in range(1, 6)]
+    pd.DataFrame(rows).to_csv(tmp_path / "prediction.csv", index=False)
+    with_viewer = prediction_sections(tmp_path)
+    without = prediction_sections(tmp_path, viewer=False)
+    assert any("#frame-" in t.html for s in with_viewer for t in s.tables)
+    assert not any("#frame-" in t.html for s in without for t in s.tables)
+    assert len(without[0].tables) == 2  # the per-frame table is still there

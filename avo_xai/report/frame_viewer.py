@@ -227,14 +227,17 @@ def frame_rows(folder: str | Path) -> tuple[list[str], dict[str, list[list[str]]
     return columns, rows
 
 
-def per_frame_table(df: pd.DataFrame, file_name: str) -> Table:
-    """A per-frame table with its frames linked to the viewer, or, past :data:`PER_FRAME_ROWS`
-    rows, a link to its CSV file beside the report (which then stays small)."""
+def per_frame_table(df: pd.DataFrame, file_name: str, viewer: bool = True) -> Table:
+    """A per-frame table with its frames linked to the viewer (``viewer``: the report has one),
+    or, past :data:`PER_FRAME_ROWS` rows, a link to its CSV file beside the report (which then
+    stays small)."""
     if len(df) <= PER_FRAME_ROWS:
+        if not viewer:
+            return linked_table(df, "per frame", link_columns=())
         return linked_table(df, "per frame (a frame number selects it in the viewer)")
+    shown = ", and each frame's rows show under its panel in the viewer" if viewer else ""
     return Table(html=f'<p>{len(df)} rows, too many to show here: they are in <a href="{quote(file_name)}">'
-                      f"{html.escape(file_name)}</a> beside this report, and each frame's rows show under its panel "
-                      "in the viewer.</p>", caption="per frame")
+                      f"{html.escape(file_name)}</a> beside this report{shown}.</p>", caption="per frame")
 
 
 # -- the viewer -----------------------------------------------------------------------------------
@@ -336,11 +339,11 @@ def _attribution_stat(folder: Path) -> tuple[pd.DataFrame, str] | None:
     return None
 
 
-def prediction_sections(folder: str | Path, compact: bool = False) -> list[Section]:
-    """The prediction section of a saliency result with ``prediction.csv``: the error timeline
-    beside an attribution statistic, a summary per model (with the frame of the largest speed
-    error linked to the viewer) and, unless ``compact``, the per-frame table with linked frames;
-    none without the table."""
+def prediction_sections(folder: str | Path, compact: bool = False, viewer: bool = True) -> list[Section]:
+    """The prediction section of a result with ``prediction.csv``: the error timeline beside an
+    attribution statistic, a summary per model (with the frame of the largest speed error
+    linked to the viewer where the report has one: ``viewer`` and not ``compact``) and, unless
+    ``compact``, the per-frame table; none without the table."""
     from avo_xai.analyses.prediction import prediction_summary
     from avo_xai.viz.prediction_plot import error_timeline
 
@@ -365,9 +368,10 @@ def prediction_sections(folder: str | Path, compact: bool = False) -> list[Secti
             "The models' speed (translation a frame) and yaw rate estimates on these frames; the sequence has no "
             "ground truth, so the errors are n/a."]
     # an assembled (compact) report has no viewer for the frame links to select
-    tables = [linked_table(summary, "per model", link_columns=() if compact else ("frame_of_max_abs_speed_error",))]
+    links = viewer and not compact
+    tables = [linked_table(summary, "per model", link_columns=("frame_of_max_abs_speed_error",) if links else ())]
     if not compact:
-        tables.append(per_frame_table(pred, PREDICTION_FILE))
+        tables.append(per_frame_table(pred, PREDICTION_FILE, viewer=links))
     return [Section("Prediction", text=text, tables=tables,
                     figures=[Figure(png_data_uri(figure_to_png(fig)), caption)])]
 

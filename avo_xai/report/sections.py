@@ -390,7 +390,7 @@ def _consistency(folder: Path, m: dict, compact: bool) -> list[Section]:
             notes=m.get("notes", []),
             figures=_figure_sections(folder), tables=[table(_csv(folder, "summary.csv"), "summary per model",
                                                             index=False)]),
-        *prediction_sections(folder, compact),
+        *prediction_sections(folder, compact, viewer=False),  # a consistency report has no frame viewer
         *_moving(folder, m.get("moving_origin", "")),
         Section("Mean share, area share and density per category", tables=[table(_csv(folder, "category_means.csv"),
                                                                                   index=False)]),
