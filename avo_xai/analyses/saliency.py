@@ -129,7 +129,7 @@ def run_saliency(models: dict[str, tuple[VONet, Checkpoint]], sequence: KittiSeq
     serial = isinstance(runner, SerialRunner)
     owner = _TemporaryFolder() if workdir is None else None
     workdir = owner.path if owner is not None else Path(workdir)
-    T_star = _ground_truth(sequence, frames) if settings.target_name == "loss" or settings.target == "loss" else None
+    T_star = _ground_truth(sequence, frames) if settings.target_name == "loss" else None
     cache_root = None if cache is None else str(cache.root)
     shards = plan_shards(list(models), sequence.seq, frames, shard_frames)
     handles = {name: runner.share(model) for name, (model, _) in models.items()}

@@ -23,6 +23,7 @@ class Runner(Protocol):
     """Runs ``fn(*args)`` for each argument tuple; yields the results in completion order."""
 
     workers: int
+    kind: str  # "serial" or "ray"
 
     def share(self, obj):
         """A handle of a large object (a model) that every task can read without a copy each."""
@@ -33,6 +34,9 @@ class Runner(Protocol):
 
     def close(self) -> None:
         ...
+
+    def describe(self) -> dict:
+        """What the manifest records of the runner."""
 
 
 class SerialRunner:
