@@ -103,3 +103,9 @@ def one_seq(text: str, command: str) -> str:
         raise AvoXaiError(f"--seq {text}: avo-xai {command} runs one sequence at a time; run it once per sequence "
                           "(saliency and consistency take lists)")
     return seqs[0]
+
+
+def driver_device(runner, device):
+    """Where the driver loads the models: ``device`` when it runs them itself; on a cluster the
+    workers move them to the device, so the driver keeps them on the CPU."""
+    return device if runner.kind == "serial" else "cpu"

@@ -8,6 +8,7 @@ import click
 
 from avo_xai.cli._common import (
     cluster_options,
+    driver_device,
     device_option,
     kitti_root_option,
     models_option,
@@ -70,7 +71,7 @@ def consistency(seg_masks, class_map, mask_encoding, resize_masks, segmenter, se
     settings = IGSettings(target=target, baseline=baseline, steps=steps, tolerance=tolerance, max_steps=max_steps)
     runner = open_runner(workers, ray_address, dev)
     try:
-        loaded = load_models(split_list(models, "--models"), dev if runner.kind == "serial" else "cpu")
+        loaded = load_models(split_list(models, "--models"), driver_device(runner, dev))
         for seq_id in seqs:
             masks = Path(seg_masks) / seq_id if len(seqs) > 1 and seg_masks is not None else seg_masks
             _consistency_of(seq_id, source, loaded, settings, runner, dev, frame_range, camera, masks, class_map,

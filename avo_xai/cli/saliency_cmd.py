@@ -8,6 +8,7 @@ import click
 
 from avo_xai.cli._common import (
     cluster_options,
+    driver_device,
     device_option,
     kitti_root_option,
     models_option,
@@ -97,8 +98,7 @@ def saliency(seq, frame_range, models, device, kitti_root, camera, target, basel
     settings = IGSettings(target=target, baseline=baseline, steps=steps, tolerance=tolerance, max_steps=max_steps)
     runner = open_runner(workers, ray_address, dev)
     try:
-        # on a cluster the workers put the models on the device; the driver keeps them on the CPU
-        loaded = load_models(split_list(models, "--models"), dev if runner.kind == "serial" else "cpu")
+        loaded = load_models(split_list(models, "--models"), driver_device(runner, dev))
         for seq_id in seqs:
             _saliency_of(seq_id, source, loaded, settings, runner, dev, frame_range, camera, models, kitti_root,
                          no_cache, method, shard_frames, with_trust, which, animation, out, len(seqs) > 1)

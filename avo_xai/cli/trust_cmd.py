@@ -72,10 +72,10 @@ def trust(seq, frame_range, models, methods, device, kitti_root, camera, target,
     if out is None:
         out = Path("runs") / f"trust-{seq_id}-{frames.start}-{frames.stop}"
         check_result_out(out, "trust", kitti_root, models)
-    from avo_xai.cli._common import open_runner
+    from avo_xai.cli._common import driver_device, open_runner
 
     runner = open_runner(workers, ray_address, dev)
-    loaded = load_models(split_list(models, "--models"), dev if runner.kind == "serial" else "cpu")
+    loaded = load_models(split_list(models, "--models"), driver_device(runner, dev))
     labels = None
     if "feature_ablation" in method_list:
         segmentation = builtin_segmentation(sequence)
