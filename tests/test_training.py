@@ -115,6 +115,43 @@ def test_skipping_windows_take_every_other_frame_and_compose_the_motion(synth_ro
     assert {win.stride for b in plain.train_batches(0) for win in b} == {1}
 
 
+def test_edited_steps_show_what_their_target_says(synth_root):
+    """Static, reversed and black pairs and dropped frames: the pair of each step and its target
+    agree (frame t twice: no motion; (t, t-1): the inverse; black: none; a dropped frame: the
+    composed motion over two frames), and validation draws the same edits every time."""
+    from avo_xai.data.kitti import KittiOdometry
+    from avo_xai.training.data import PairEdits
+
+    data = [load_sequence_data(synth_root, "00", (32, 104), progress=False)]
+    edits = PairEdits(static=0.2, reversed=0.2, black=0.1, drop=0.3)
+    sampler = WindowSampler([data[0].n_pairs], 6, 6, 8, 0.2, seed=0, edits=edits)
+    windows = [w for b in sampler.train_batches(0) for w in b]
+    kinds = {k for w in windows for k in (w.edits or ())}
+    assert kinds == {"", "static", "reversed", "black"}
+    assert any(w.offsets is not None and w.span > w.length for w in windows)
+    frames = data[0].frames.float() / 255 - 0.5
+    poses = KittiOdometry(synth_root).sequence("00").poses
+    for w in windows[:8]:
+        pairs, T = make_batch(data, [w])
+        idx = [w.start + o for o in w.frame_offsets()]
+        for j, kind in enumerate(w.edits or ("",) * w.length):
+            a, b = idx[j], idx[j + 1]
+            motion = np.linalg.inv(poses[a]) @ poses[b]
+            want_pair = {"": (a, b), "static": (b, b), "reversed": (b, a)}.get(kind)
+            if want_pair is None:  # black
+                assert torch.all(pairs[0, j] == -0.5)
+            else:
+                assert torch.equal(pairs[0, j, :3], frames[want_pair[0]])
+                assert torch.equal(pairs[0, j, 3:], frames[want_pair[1]])
+            want = {"": motion, "reversed": np.linalg.inv(motion)}.get(kind, np.eye(4))
+            assert np.allclose(T[0, j].double().numpy(), want, atol=1e-5), (kind, j)
+    val = [w.edits for b in sampler.val_batches() for w in b]
+    assert val == [w.edits for b in sampler.val_batches() for w in b] and any(val)
+    assert all(w.offsets is None for b in sampler.val_batches() for w in b)  # the tiling keeps every frame
+    with pytest.raises(ValueError, match="sum to more than 1"):
+        PairEdits(static=0.6, reversed=0.5)
+
+
 def test_training_writes_a_checkpoint_and_resumes(synth_root, tmp_path):
     settings = TrainSettings(arch="avo", config=CONFIGS["tiny"], train_seqs=("00", "01"), data_root=str(synth_root),
                              data_label="unit-test synthetic", epochs=1, batch_size=4, min_len=2, max_len=4,

@@ -32,6 +32,15 @@ from avo_xai.cli._common import device_option, kitti_root_option, parse_seqs, re
               help="Probability of mirroring a training window (the paper uses none).")
 @click.option("--skip", type=click.FloatRange(0, 1), default=0.0, show_default=True,
               help="Share of training batches whose windows take every other frame (twice the motion).")
+@click.option("--static-pairs", type=click.FloatRange(0, 1), default=0.0, show_default=True,
+              help="Per step: probability of replacing the pair by frame t twice, with a zero-motion target.")
+@click.option("--reversed-pairs", type=click.FloatRange(0, 1), default=0.0, show_default=True,
+              help="Per step: probability of feeding (t, t-1), with the inverse motion as target.")
+@click.option("--black-pairs", type=click.FloatRange(0, 1), default=0.0, show_default=True,
+              help="Per step: probability of a black pair, with a zero-motion target.")
+@click.option("--drop-frames", type=click.FloatRange(0, 1), default=0.0, show_default=True,
+              help="Per step: probability of skipping a frame (twice the motion at a step the memory "
+                   "cannot predict).")
 @click.option("--extra-seeds", default=None,
               help="Also train on the training sequences of more built-in worlds, rendered with these "
                    "generator seeds (comma-separated; built-in data only).")
@@ -61,7 +70,8 @@ from avo_xai.cli._common import device_option, kitti_root_option, parse_seqs, re
 @click.option("--out", required=True, type=click.Path(dir_okay=False, path_type=Path), help="Checkpoint to write.")
 def train(arch, config_name, kitti_root, train_seqs, camera, epochs, batch_size, min_len, max_len, len_warmup, lr,
           lr_decay, threads, patience, flip, extra_seeds, input_size, eval_seqs, seed, init, skip, precision,
-          ema, loss_weighting, weight_warmup, resume, device, tf32, out) -> None:
+          ema, loss_weighting, weight_warmup, resume, device, tf32, out, static_pairs=0.0, reversed_pairs=0.0,
+          black_pairs=0.0, drop_frames=0.0) -> None:
     """Train a VO model (Adam, random sub-sequences, early stopping on 5 % held-out data)."""
     from avo_xai.cli.synth_cmd import parse_size
     from avo_xai.errors import AvoXaiError
@@ -103,7 +113,9 @@ def train(arch, config_name, kitti_root, train_seqs, camera, epochs, batch_size,
                              min_len=min_len, max_len=max_len, lr=lr, patience=patience, flip=flip, seed=seed,
                              lr_decay=lr_decay, threads=threads, len_warmup=len_warmup,
                              init=str(init) if init else None, skip=skip, precision=precision, ema=ema,
-                             loss_weighting=loss_weighting, weight_warmup=weight_warmup)
+                             loss_weighting=loss_weighting, weight_warmup=weight_warmup,
+                             static_pairs=static_pairs, reversed_pairs=reversed_pairs, black_pairs=black_pairs,
+                             drop_frames=drop_frames)
     if tf32 and dev.type == "cuda":
         import torch
 

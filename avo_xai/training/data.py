@@ -44,17 +44,76 @@ def load_sequence_data(root: Path, seq: str, size: tuple[int, int], camera: str 
                         xi_star=se3_log(rel))
 
 
+#: what a step of a training window may be replaced by (see :class:`PairEdits`)
+EDIT_NONE, EDIT_STATIC, EDIT_REVERSED, EDIT_BLACK = "", "static", "reversed", "black"
+
+
+@dataclass(frozen=True)
+class PairEdits:
+    """Per-step probabilities of the edits that make a network read motion from its pair.
+
+    A network trained on real windows only can estimate the speed from its memory: the shipped
+    pair of an earlier version drove forward at 85-90 % of the speed on a reversed pair. Edited
+    steps give the memory a motion it cannot predict, with the target that the pair shows:
+    ``static`` (frame t twice: no motion), ``reversed`` ((t, t-1): the inverse motion),
+    ``black`` (both frames black: no motion seen, so none estimated), and ``drop`` (the step
+    skips a frame: twice the motion, at a random step of the window).
+    """
+
+    static: float = 0.0
+    reversed: float = 0.0
+    black: float = 0.0
+    drop: float = 0.0
+
+    def __post_init__(self) -> None:
+        for name in ("static", "reversed", "black", "drop"):
+            v = getattr(self, name)
+            if not 0.0 <= v <= 1.0:
+                raise ValueError(f"pair edit probability {name}={v} is not in [0, 1]")
+        if self.static + self.reversed + self.black > 1.0:
+            raise ValueError("the static, reversed and black probabilities sum to more than 1")
+
+    @property
+    def any(self) -> bool:
+        return bool(self.static or self.reversed or self.black or self.drop)
+
+    def draw(self, rng: np.random.Generator, length: int) -> tuple[tuple[int, ...] | None, tuple[str, ...] | None]:
+        """Frame offsets (length + 1, from 0) and the edit of each step, or None where unchanged."""
+        offsets = None
+        if self.drop:
+            offsets = tuple(int(v) for v in np.concatenate([[0], np.cumsum(1 + (rng.random(length) < self.drop))]))
+        edits = None
+        p_edit = self.static + self.reversed + self.black
+        if p_edit:
+            u = rng.random(length)
+            kinds = np.full(length, EDIT_NONE, dtype=object)
+            kinds[u < self.static + self.reversed + self.black] = EDIT_BLACK
+            kinds[u < self.static + self.reversed] = EDIT_REVERSED
+            kinds[u < self.static] = EDIT_STATIC
+            if (kinds != EDIT_NONE).any():
+                edits = tuple(str(k) for k in kinds)
+        return offsets, edits
+
+
 @dataclass(frozen=True)
 class Window:
     seq: int  # index into the list of sequences
     start: int  # first pair (pair k joins frames k and k+1)
     length: int  # steps of the window
     stride: int = 1  # frames per step: 2 skips every other frame (the motion of a faster drive)
+    offsets: tuple[int, ...] | None = None  # frame of each step's end from ``start`` (length + 1)
+    edits: tuple[str, ...] | None = None  # per step: "" or a PairEdits kind
 
     @property
     def span(self) -> int:
         """Consecutive pairs the window covers."""
-        return self.length * self.stride
+        return self.offsets[-1] if self.offsets is not None else self.length * self.stride
+
+    def frame_offsets(self) -> list[int]:
+        """The window's frames, from ``start`` (length + 1 of them)."""
+        if self.offsets is not None:
+            return list(self.offsets)
+        return [k * self.stride for k in range(self.length + 1)]
 
 
 class WindowSampler:
@@ -65,12 +124,15 @@ class WindowSampler:
     """
 
     def __init__(self, pair_counts: list[int], min_len: int, max_len: int, batch_size: int,
-                 val_fraction: float = 0.05, block: int = 25, seed: int = 0, skip: float = 0.0) -> None:
+                 val_fraction: float = 0.05, block: int = 25, seed: int = 0, skip: float = 0.0,
+                 edits: PairEdits | None = None) -> None:
         if not 1 <= min_len <= max_len:
             raise ValueError("need 1 <= min_len <= max_len")
         self.skip = skip  # share of training batches whose windows take every other frame
+        self.edits = edits or PairEdits()
         self.min_len, self.max_len, self.batch_size = min_len, max_len, batch_size
         rng = np.random.default_rng(seed)
+        self._val_seed = seed + 104729
         blocks = [(s, a, min(a + block, n)) for s, n in enumerate(pair_counts) for a in range(0, n, block)]
         n_val = max(1, int(round(val_fraction * len(blocks)))) if val_fraction > 0 else 0
         val_ids = set(rng.choice(len(blocks), size=n_val, replace=False).tolist()) if n_val else set()
@@ -83,6 +145,8 @@ class WindowSampler:
         # starts[S][s]: pair indices where S consecutive pairs fit inside training pairs
         self._starts = {}
         spans = set(range(min_len, max_len + 1)) | ({2 * k for k in range(min_len, max_len + 1)} if skip else set())
+        if self.edits.drop:  # a dropped frame per step at most: any span from length to twice it
+            spans |= set(range(min_len, 2 * max_len * (2 if skip else 1) + 1))
         for span in sorted(spans):
             per = []
             for m in self.train_mask:
@@ -102,20 +166,39 @@ class WindowSampler:
         while covered < self.n_train_pairs:
             length = int(rng.integers(self.min_len, top + 1))
             stride = 2 if self.skip and rng.random() < self.skip else 1
-            starts = self._starts[length * stride]
-            weights = np.array([len(p) for p in starts], float)
-            seqs = rng.choice(len(starts), size=self.batch_size, p=weights / weights.sum())
-            batch = [Window(int(s), int(rng.choice(starts[s])), length, stride) for s in seqs]
+            if not self.edits.any:
+                starts = self._starts[length * stride]
+                weights = np.array([len(p) for p in starts], float)
+                seqs = rng.choice(len(starts), size=self.batch_size, p=weights / weights.sum())
+                batch = [Window(int(s), int(rng.choice(starts[s])), length, stride) for s in seqs]
+            else:
+                batch = [self._edited_window(rng, length, stride) for _ in range(self.batch_size)]
             batches.append(batch)
             covered += length * self.batch_size
         return batches
 
+    def _edited_window(self, rng: np.random.Generator, length: int, stride: int) -> Window:
+        offsets, edits = self.edits.draw(rng, length)
+        if offsets is not None and stride > 1:  # a skipping batch keeps its stride on every step
+            offsets = tuple(int(v) * stride for v in offsets)
+        span = offsets[-1] if offsets is not None else length * stride
+        starts = self._starts[span]
+        weights = np.array([len(p) for p in starts], float)
+        s = int(rng.choice(len(starts), p=weights / weights.sum()))
+        return Window(s, int(rng.choice(starts[s])), length, stride, offsets, edits)
+
     def val_batches(self) -> list[list[Window]]:
         """Fixed tiling of the held-out blocks into windows of max_len (the last may be shorter)."""
         windows = []
+        # edited steps (never dropped frames: the tiling is fixed) drawn once with a fixed seed, so
+        # that the validation loss also measures whether the network reads motion from the pair
+        pair_only = PairEdits(static=self.edits.static, reversed=self.edits.reversed, black=self.edits.black)
+        rng = np.random.default_rng(self._val_seed)
         for s, a, b in self.val_blocks:
             for k in range(a, b, self.max_len):
-                windows.append(Window(s, k, min(self.max_len, b - k)))
+                length = min(self.max_len, b - k)
+                edits = pair_only.draw(rng, length)[1] if pair_only.any else None
+                windows.append(Window(s, k, length, edits=edits))
         by_len: dict[int, list[Window]] = {}
         for w in windows:
             by_len.setdefault(w.length, []).append(w)
@@ -123,17 +206,31 @@ class WindowSampler:
                 for i in range(0, len(ws), self.batch_size)]
 
 
+def _motion(T_star: torch.Tensor, a: int, b: int) -> torch.Tensor:
+    """inv(P_a) P_b for frames a < b: T*_a ... T*_{b-1}."""
+    return T_star[a] if b == a + 1 else torch.linalg.multi_dot(list(T_star[a:b]))
+
+
 def make_batch(data: list[SequenceData], windows: list[Window], flip: np.ndarray | None = None):
     """Stack windows into pairs (B, T, 6, H, W) float32 in [-0.5, 0.5] and T* (B, T, 4, 4)."""
     pairs, targets = [], []
+    eye = torch.eye(4)
     for k, w in enumerate(windows):
         d = data[w.seq]
-        f = d.frames[w.start:w.start + w.span + 1:w.stride].float().div_(255.0).sub_(0.5)
+        idx = [w.start + o for o in w.frame_offsets()]
+        f = d.frames[idx].float().div_(255.0).sub_(0.5)
         p = torch.cat([f[:-1], f[1:]], dim=1)
-        T = d.T_star[w.start:w.start + w.span]
-        if w.stride > 1:  # inv(P_k) P_{k+s} = T*_k ... T*_{k+s-1}
-            T = T.reshape(w.length, w.stride, 4, 4)
-            T = torch.stack([torch.linalg.multi_dot(list(step)) for step in T])
+        T = torch.stack([_motion(d.T_star, a, b) for a, b in zip(idx[:-1], idx[1:])])
+        for j, kind in enumerate(w.edits or ()):
+            if kind == EDIT_STATIC:  # frame t twice: no motion
+                p[j] = torch.cat([f[j + 1], f[j + 1]])
+                T[j] = eye
+            elif kind == EDIT_REVERSED:  # (t, t-1): the inverse motion
+                p[j] = torch.cat([f[j + 1], f[j]])
+                T[j] = torch.linalg.inv(T[j])
+            elif kind == EDIT_BLACK:  # nothing seen, nothing estimated
+                p[j] = -0.5
+                T[j] = eye
         if flip is not None and flip[k]:
             p = p.flip(-1)
             T = mirror_poses(T)  # both frames mirrored about the vertical image axis

@@ -28,6 +28,7 @@ from avo_xai.models.checkpoint import (
 from avo_xai.models.config import ModelConfig
 from avo_xai.models.vonet import VONet
 from avo_xai.training.data import (
+    PairEdits,
     SequenceData,
     WindowSampler,
     load_sequence_data,
@@ -65,6 +66,15 @@ class TrainSettings:
     ema: float = 0.0  # decay per batch of an exponential moving average of the weights (0: none)
     loss_weighting: str = "paper"  # "learned": the paper's loss with learned axis precisions
     weight_warmup: int = 0  # with "learned": epochs on the paper's weights before the precisions learn
+    # per-step probabilities of static, reversed and black pairs and of dropped frames (PairEdits)
+    static_pairs: float = 0.0
+    reversed_pairs: float = 0.0
+    black_pairs: float = 0.0
+    drop_frames: float = 0.0
+
+    def pair_edits(self) -> PairEdits:
+        return PairEdits(static=self.static_pairs, reversed=self.reversed_pairs, black=self.black_pairs,
+                         drop=self.drop_frames)
 
     def to_dict(self) -> dict:
         """The settings as plain JSON values (provenance, the training state, resume checks)."""
@@ -74,7 +84,8 @@ class TrainSettings:
         d["extra_roots"] = list(self.extra_roots)
         # settings of runs from before these options compare equal
         for key, default in (("extra_roots", []), ("precision", "fp32"), ("ema", 0.0), ("loss_weighting", "paper"),
-                             ("weight_warmup", 0)):
+                             ("weight_warmup", 0), ("static_pairs", 0.0), ("reversed_pairs", 0.0),
+                             ("black_pairs", 0.0), ("drop_frames", 0.0)):
             if d[key] == default:
                 del d[key]
         # plain JSON values only (no tuples, paths or numpy scalars): the dict goes into weights-only
@@ -177,6 +188,10 @@ def _set_up(settings: TrainSettings, out: Path, resume: bool, progress: bool,
     """Data, split, target statistics, model (with initial weights), loss, optimiser, schedule."""
     t_start = time.perf_counter()
     encoder_dtype = _encoder_dtype(settings.precision)  # refuse a bad value before loading the data
+    try:
+        edits = settings.pair_edits()
+    except ValueError as exc:
+        raise AvoXaiError(str(exc)) from None
     if encoder_dtype is torch.bfloat16 and cpu_has_native_bf16() is False:
         warnings.warn("--precision bf16 on a CPU without AMX or AVX512-BF16: autocast emulates bfloat16 "
                       "there and training runs many times slower (13x measured); use --precision fp32",
@@ -189,7 +204,8 @@ def _set_up(settings: TrainSettings, out: Path, resume: bool, progress: bool,
     data = [load_sequence_data(Path(root), s, size, settings.camera, progress)
             for root in (settings.data_root, *settings.extra_roots) for s in settings.train_seqs]
     sampler = WindowSampler([d.n_pairs for d in data], settings.min_len, settings.max_len,
-                            settings.batch_size, settings.val_fraction, seed=settings.seed, skip=settings.skip)
+                            settings.batch_size, settings.val_fraction, seed=settings.seed, skip=settings.skip,
+                            edits=edits)
     train_targets = np.concatenate([d.xi_star[m] for d, m in zip(data, sampler.train_mask)])
     mean, cov = target_statistics(train_targets)
     # the checkpoint would refuse these statistics on load: say so before training, not after
