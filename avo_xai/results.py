@@ -77,6 +77,9 @@ def read_manifest(folder: str | Path, kinds: tuple[str, ...] | None = None) -> d
     except json.JSONDecodeError as err:
         raise ResultError(f"{path} is not valid JSON ({err.msg}, line {err.lineno}); rerun the command "
                           "that wrote it") from None
+    except (UnicodeDecodeError, RecursionError) as err:
+        raise ResultError(f"{path} is not a readable manifest ({type(err).__name__}); rerun the command that "
+                          "wrote it") from None
     if not isinstance(manifest, dict):
         raise ResultError(f"{path} holds a JSON {type(manifest).__name__}, not the object of an avo-xai "
                           "manifest; rerun the command that wrote it")
@@ -91,7 +94,7 @@ def result_kind(folder: str | Path) -> str | None:
     a bad folder: callers use it to decide whether a folder may be replaced."""
     try:
         manifest = json.loads((Path(folder) / MANIFEST).read_text())
-    except (OSError, UnicodeDecodeError, ValueError):
+    except (OSError, UnicodeDecodeError, ValueError, RecursionError):
         return None
     kind = manifest.get("kind") if isinstance(manifest, dict) else None
     return kind if kind in RESULT_KINDS else None

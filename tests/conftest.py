@@ -69,3 +69,19 @@ def tiny_checkpoints(tmp_path_factory) -> dict[str, Path]:
         save_checkpoint(path, model, np.array([0, 0, 0.8, 0, 0, 0.0]), cov, {"data": "untrained test model"})
         out[arch] = path
     return out
+
+
+@pytest.fixture
+def computed(monkeypatch):
+    """The frames whose attribution was computed (not taken from the cache), in call order."""
+    from avo_xai.attribution.engine import SequenceIG
+
+    calls: list[int] = []
+    original = SequenceIG.attribute_frame
+
+    def spy(self, prev, cur, state, frame, *args, **kwargs):
+        calls.append(frame)
+        return original(self, prev, cur, state, frame, *args, **kwargs)
+
+    monkeypatch.setattr(SequenceIG, "attribute_frame", spy)
+    return calls

@@ -134,7 +134,9 @@ def test_loss_cli_and_report_assembly(tiny_checkpoints, kitti_mini, kitti_masks,
     capsys.readouterr()
     assert _cli("report", "--from", out, sal, "--out", tmp_path / "r.html") == 0
     html = (tmp_path / "r.html").read_text()
-    assert "Loss trace" in html and "Saliency" in html and "image/gif" not in html  # compact: no animation
+    # every section of each part: the saliency run's frame viewer and animation included
+    assert "Loss trace" in html and "Saliency" in html and "image/gif" in html
+    assert 'id="frame-viewer-2"' in html and "data-frame-viewer" in html
     assert _cli("report", "--from", out, "--from", sal, "--out", tmp_path / "png", "--format", "png") == 0
     pngs = sorted((tmp_path / "png").glob("*.png"))
     assert [p.name for p in pngs] == ["01_loss_loss_trace.png", "02_saliency_saliency_panels.png"]

@@ -312,5 +312,71 @@ def test_a_remote_cluster_device_is_not_checked_here():
     with pytest.raises(AvoXaiError, match="no CUDA device"):
         resolve_device("cuda")
     assert resolve_device("cuda:1", here=False) == torch.device("cuda:1")
-    with pytest.raises(AvoXaiError, match="cpu or cuda"):
+    with pytest.raises(AvoXaiError, match="not a device"):
         resolve_device("mps", here=False)
+
+
+USER_MODEL = '''
+import torch
+
+
+class Brightness(torch.nn.Module):
+    input_size = (32, 96)
+    context = "none"
+
+    def __init__(self):
+        super().__init__()
+        self.w = torch.nn.Parameter(torch.tensor(2.0))
+
+    def step(self, pair, state):
+        speed = self.w * ((pair[:, 3:] - pair[:, :3]) ** 2).mean(dim=(1, 2, 3)) + 0.3
+        z = torch.zeros_like(speed)
+        return torch.stack([z, z, speed, z, z, z], 1), None
+
+
+def build():
+    return Brightness()
+'''
+
+
+@pytest.mark.slow
+@pytest.mark.xdist_group("ray")
+def test_a_python_model_runs_on_ray_workers_as_in_this_process(kitti_mini, tmp_path):
+    """The model file exists only in the driver: its module travels by value to the workers,
+    which give the serial run's maps; --workers beyond the CPUs is bounded by them."""
+    pytest.importorskip("ray")
+    from avo_xai.cluster import RayRunner, SerialRunner
+    from avo_xai.models.loading import load_model
+
+    path = tmp_path / "brightness_model.py"
+    path.write_text(USER_MODEL)
+    model, card = load_model(f"python:{path}")
+    models = {"python:brightness_model": (model, card)}
+    seq = KittiOdometry(kitti_mini).sequence("06")
+    frames = range(1, 7)
+    serial = run_saliency(models, seq, frames, SETTINGS, progress=False, runner=SerialRunner(), shard_frames=3)
+    runner = RayRunner(workers=2)
+    try:
+        dist = run_saliency(models, seq, frames, SETTINGS, progress=False, runner=runner, shard_frames=3)
+        with pytest.warns(UserWarning, match="--workers 1000 is more than the"):
+            big = RayRunner(workers=1000)
+        assert big.workers <= (os.cpu_count() or 1)
+    finally:
+        runner.close()
+    assert {s["pid"] for s in dist.shards}.isdisjoint({os.getpid()})
+    for fa, fb in zip(serial.results["python:brightness_model"].frames, dist.results["python:brightness_model"].frames):
+        assert fa.frame == fb.frame and _rel_l2(fa, fb) <= 1e-6
+
+
+@pytest.mark.parametrize("address, words", [("127.0.0.1:1", "no Ray head answers there"),
+                                            ("127.0.0.1:99999", "a port from 1 to 65535"),
+                                            ("nonsense", "give HOST:PORT")])
+def test_an_unreachable_ray_address_fails_within_seconds(address, words):
+    pytest.importorskip("ray")
+    from avo_xai.cluster import make_runner
+    from avo_xai.errors import AvoXaiError
+
+    t0 = time.perf_counter()
+    with pytest.raises(AvoXaiError, match=words):
+        make_runner(address=address)
+    assert time.perf_counter() - t0 < 15

@@ -30,20 +30,6 @@ def root(kitti_mini, tmp_path):
     return dst
 
 
-@pytest.fixture
-def computed(monkeypatch):
-    """The frames whose attribution was computed (not taken from the cache), in call order."""
-    calls: list[int] = []
-    original = SequenceIG.attribute_frame
-
-    def spy(self, prev, cur, state, frame, *args, **kwargs):
-        calls.append(frame)
-        return original(self, prev, cur, state, frame, *args, **kwargs)
-
-    monkeypatch.setattr(SequenceIG, "attribute_frame", spy)
-    return calls
-
-
 def _invert(root, frame: int) -> None:
     path = root / "sequences" / "06" / "image_0" / f"{frame:06d}.png"
     img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)

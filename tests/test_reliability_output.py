@@ -200,7 +200,7 @@ def test_out_inside_the_data_cache_is_refused(kitti_mini, models, tmp_path, caps
     _no_work(monkeypatch)
     out = cache_dir() / "builtin" / "mine"
     assert _cli(*_loss_args(kitti_mini, models, out)) == 1
-    assert f"lies inside {cache_dir() / 'builtin'}, an input of this run" in _one_line_error(capsys)
+    assert f"lies inside {cache_dir()}, an input of this run" in _one_line_error(capsys)
     assert not out.exists()
 
 

@@ -144,3 +144,38 @@ def test_referencing_report_loads_panels_from_files_beside_it(browser, reports):
         assert problems == []
     finally:
         page.close()
+
+
+def test_an_assembled_report_keeps_the_viewer_of_its_saliency_part(browser, reports, tiny_checkpoints, kitti_mini,
+                                                                   tmp_path):
+    """``report --from`` (as ``make demo`` assembles the demo) browses the saliency part's frames
+    like its own report does, with panels embedded or, past the budget, referenced from the
+    report's own folder."""
+    from avo_xai.cli.main import main
+
+    sal = reports["embedded"].parent
+    loss = tmp_path / "loss"
+    models = f"{tiny_checkpoints['avo']},{tiny_checkpoints['deepvo']}"
+    assert main(["loss", "--seq", "06", "--frames", "3:8", "--kitti-root", str(kitti_mini), "--models", models,
+                 "--out", str(loss)]) == 0
+    out = tmp_path / "elsewhere" / "demo.html"
+    assert main(["report", "--from", str(sal), str(loss), "--out", str(out)]) == 0
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(frame_viewer, "EMBED_BUDGET", 0)
+        linked = tmp_path / "elsewhere" / "linked.html"
+        assert main(["report", "--from", str(sal), str(loss), "--out", str(linked)]) == 0
+    beside = Path(os.path.relpath(sal / "panels", linked.parent)).as_posix()
+    for path, src in ((out, "data:image/jpeg;base64,"), (linked, beside)):
+        page, problems = _open(browser, path)
+        try:
+            label, img = page.locator(".fv-label"), page.locator(".fv-image")
+            assert label.text_content() == f"frame {FRAMES[0]} (1 of {len(FRAMES)})"
+            _loaded(page)
+            assert img.get_attribute("src").startswith(src)
+            page.locator(".fv-next").click()
+            assert label.text_content().startswith(f"frame {FRAMES[1]} ")
+            _loaded(page)
+            assert page.get_by_text("Loss trace", exact=False).count() > 0
+            assert problems == []
+        finally:
+            page.close()

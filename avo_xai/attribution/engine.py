@@ -78,6 +78,15 @@ class IGSettings:
     # channels_last, and slow to compile cold: see the README's performance section)
     seed: int = 0
 
+    def __post_init__(self) -> None:
+        if self.tolerance is not None and not (0.0 <= float(self.tolerance) <= 1.0):  # NaN fails too
+            raise AvoXaiError(f"--tolerance {self.tolerance}: give a relative error between 0 and 1, e.g. 0.01")
+        if self.steps < 2:
+            raise AvoXaiError(f"--steps {self.steps}: IG needs at least 2 steps")
+        if self.max_steps < self.steps:
+            raise AvoXaiError(f"--max-steps {self.max_steps} is below --steps {self.steps}; raise --max-steps or "
+                              "lower --steps")
+
     def to_dict(self) -> dict:
         out = {k: getattr(self, k) for k in self.__dataclass_fields__}
         out["target"], out["baseline"] = self.target_name, self.baseline_name

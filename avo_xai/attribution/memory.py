@@ -222,7 +222,7 @@ class MemoryResult:
                                   memory_parts=tuple(float(r[c]) for c in parts if pd.notna(r[c])))
                       for _, r in df.iterrows()]
             return cls(frames=frames, **meta)
-        except (ValueError, KeyError, TypeError, AttributeError, pd.errors.ParserError) as err:
+        except (ValueError, KeyError, TypeError, AttributeError, RecursionError, pd.errors.ParserError) as err:
             raise ResultError(f"{folder} is not a memory attribution result ({type(err).__name__}); rerun "
                               "MemoryAttribution.explain and save the result") from None
 

@@ -31,6 +31,7 @@ class FrameAttribution:
     seconds: float = 0.0
     quadrature_error: float = float("nan")  # rel. L2 of the n- against the n/2-step result, where
     # --tolerance asked for it (NaN: not estimated)
+    cached: bool = field(default=False, compare=False)  # read from the attribution cache (not saved)
 
     @property
     def completeness(self) -> float:
@@ -198,7 +199,7 @@ class AttributionResult:
             meta = json.loads(index.read_text())
             indices = [int(t) for t in meta.pop("frame_indices")]
             meta["input_size"] = tuple(meta["input_size"])
-        except (ValueError, KeyError, TypeError, AttributeError) as err:
+        except (ValueError, KeyError, TypeError, AttributeError, RecursionError) as err:
             raise ResultError(f"{index} is not an attribution index ({type(err).__name__}); rerun "
                               "avo-xai saliency") from None
         if lazy:

@@ -13,6 +13,7 @@ the result (the driver) writes them to disk as they come and holds one shard at 
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import io
@@ -116,11 +117,14 @@ def _state_key(ckpt, size, running_hash: str) -> str | None:
 
 
 class _StateStore:
-    """Recurrent states at chunk boundaries, in the attribution cache (``states/``)."""
+    """Recurrent states at chunk boundaries, in the attribution cache (``states/``). A stored
+    state is used only if it has the model's state shapes and is finite; a cache that cannot be
+    written is skipped (the states are recomputed next time)."""
 
-    def __init__(self, cache: AttributionCache | None, ckpt, size) -> None:
+    def __init__(self, cache: AttributionCache | None, ckpt, size, shapes: list[tuple[int, ...]]) -> None:
         self.root = None if cache is None else cache.root / "states"
-        self.ckpt, self.size = ckpt, size
+        self.ckpt, self.size, self.shapes = ckpt, size, [tuple(sh) for sh in shapes]
+        self.cache = cache
 
     def _path(self, running_hash: str) -> Path | None:
         key = _state_key(self.ckpt, self.size, running_hash)
@@ -132,18 +136,30 @@ class _StateStore:
             return None
         try:
             with np.load(p, allow_pickle=False) as z:
-                return tuple(z[f"s{k}"] for k in range(len(z.files)))
+                state = tuple(z[f"s{k}"] for k in range(len(z.files)))
         except Exception:  # a damaged entry is recomputed, never trusted
             return None
+        if ([tuple(t.shape) for t in state] != self.shapes or any(t.dtype != np.float32 for t in state)
+                or not all(np.isfinite(t).all() for t in state)):
+            return None  # another model's, tampered or damaged: recomputed
+        return state
 
     def put(self, running_hash: str, state: tuple[np.ndarray, ...]) -> None:
         p = self._path(running_hash)
-        if p is None:
+        if p is None or (self.cache is not None and self.cache.disabled):
             return
-        p.parent.mkdir(parents=True, exist_ok=True)
         tmp = p.with_name(f".{p.stem}.{os.getpid()}.tmp.npz")
-        np.savez(tmp, **{f"s{k}": s for k, s in enumerate(state)})
-        os.replace(tmp, p)
+        try:
+            p.parent.mkdir(parents=True, exist_ok=True)
+            np.savez(tmp, **{f"s{k}": s for k, s in enumerate(state)})
+            os.replace(tmp, p)
+        except OSError as err:
+            with contextlib.suppress(OSError):
+                tmp.unlink()
+            if self.cache is not None:
+                self.cache.disable(f"cannot write the attribution cache at {self.cache.root} "
+                                   f"({err.strerror or type(err).__name__}: {err.filename or p}); computing "
+                                   "without caching")
 
 
 def _numpy_state(state) -> tuple[np.ndarray, ...] | None:
@@ -165,7 +181,8 @@ def plan_context(model, ckpt, sequence, shards: list[Shard], settings: IGSetting
         return ContextPlan(name, {s.start: ShardStart(0) for s in shards}, "sequence-start",
                            time.perf_counter() - t0)
     size = tuple(ckpt.input_size)
-    store = _StateStore(cache, ckpt, size)
+    like = torch.zeros(1, device=next(model.parameters()).device)
+    store = _StateStore(cache, ckpt, size, [tuple(t.shape) for t in model.zero_state(1, like)])
     # chunk ends: every window (the state before its first pair) and every CONTEXT_CHUNK frames
     last = windows[-1]
     ends = sorted(set(windows) | set(range(CONTEXT_CHUNK, last, CONTEXT_CHUNK)))
@@ -275,12 +292,6 @@ def run_shard(job: ShardJob, model) -> ShardReport:
     cache = AttributionCache(job.cache_root) if job.cache_root is not None else None
     T_star = None if job.T_star is None else {t: torch.as_tensor(v) for t, v in job.T_star.items()}
     report = ShardReport(shard=shard, frames=[], pid=os.getpid(), host=socket.gethostname())
-    in_cache = set()
-    if cache is not None:
-        for t in shard.frames:
-            p = cache.path(engine, stack, t, None if T_star is None else T_star[t])
-            if p is not None and p.is_file():
-                in_cache.add(t)
     # the context is a forward pass over the window (cheap beside attribution), run even when
     # every frame is cached: it gives the model's estimates, which the report sets beside the maps
     c0 = time.perf_counter()
@@ -294,7 +305,8 @@ def run_shard(job: ShardJob, model) -> ShardReport:
                                  progress=job.progress)
     for fa in frames:
         report.frames.append((fa.frame, _frame_bytes(fa)))
-        (report.cached if fa.frame in in_cache else report.computed).append(fa.frame)
+        # what the cache really gave: an entry that failed its checks was recomputed
+        (report.cached if fa.cached else report.computed).append(fa.frame)
     report.extras = dict(engine._extras)
     report.seconds = time.perf_counter() - t0
     report.started, report.finished = started, time.time()

@@ -35,6 +35,10 @@ def resolve_data(kitti_root: str | None, seqs: list[str], quiet: bool = False) -
     return DataSource(root=root, label=f"built-in synthetic data (seed {BUILTIN_SEED})", builtin=True)
 
 
+#: the most sequences one command takes (KITTI has 22; ids are checked against the disk later)
+MAX_SEQUENCES = 100
+
+
 def split_list(text: str, what: str) -> list[str]:
     items = [t.strip() for t in text.split(",") if t.strip()]
     if not items:
@@ -54,7 +58,15 @@ def parse_seqs(text: str, option: str = "--seq") -> list[str]:
         first, last = int(ends[0]), int(ends[-1])
         if last < first:
             raise AvoXaiError(f"{option} {part}: a range runs upwards, e.g. {last:02d}-{first:02d}")
+        if last - first >= MAX_SEQUENCES:
+            raise AvoXaiError(f"{option} {part}: a range of {last - first + 1} sequences; KITTI has 22 (00-21), give "
+                              "the ones on disk")
         out += [f"{k:02d}" for k in range(first, last + 1)]
+    twice = sorted({s for s in out if out.count(s) > 1})
+    if twice:
+        raise AvoXaiError(f"{option} {text} names {', '.join(twice)} more than once; give each sequence once")
+    if len(out) > MAX_SEQUENCES:
+        raise AvoXaiError(f"{option} {text}: {len(out)} sequences; give at most {MAX_SEQUENCES}")
     return out
 
 

@@ -39,14 +39,14 @@ def model_files(models: str | None) -> list[Path]:
 
 
 def data_inputs(kitti_root: str | os.PathLike | None) -> list[Path]:
-    """The KITTI root (option or environment) and avo-xai's caches: built-in data, attributions,
-    exported ONNX models."""
+    """The KITTI root (option or environment) and avo-xai's whole cache folder (built-in data,
+    attributions, states, cached masks, exported ONNX models): nothing writes into it but the
+    caches themselves."""
     from avo_xai.data.builtin import cache_dir
     from avo_xai.data.kitti import resolve_kitti_root
 
     root = resolve_kitti_root(kitti_root)
-    cache = cache_dir()
-    return ([root] if root is not None else []) + [cache / "builtin", cache / "attributions", cache / "onnx"]
+    return ([root] if root is not None else []) + [cache_dir()]
 
 
 def check_result_out(out: Path, kind: str, kitti_root=None, models: str | None = None,

@@ -17,7 +17,7 @@ from avo_xai.cli._common import (
     resolve_data,
     split_list,
 )
-from avo_xai.cli.saliency_cmd import ig_options, method_option
+from avo_xai.cli._options import ig_options, method_option
 from avo_xai.cli.segment_cmd import segmenter_options
 
 
@@ -67,8 +67,8 @@ def consistency(seg_masks, class_map, mask_encoding, resize_masks, segmenter, se
         if missing:
             raise AvoXaiError(f"--seq {seq} names several sequences, so --seg-masks {seg_masks} must hold one folder "
                               f"per sequence; {Path(seg_masks) / missing[0]} is missing")
-    source = resolve_data(kitti_root, seqs)
     settings = IGSettings(target=target, baseline=baseline, steps=steps, tolerance=tolerance, max_steps=max_steps)
+    source = resolve_data(kitti_root, seqs)
     runner = open_runner(workers, ray_address, dev)
     try:
         loaded = load_models(split_list(models, "--models"), driver_device(runner, dev))

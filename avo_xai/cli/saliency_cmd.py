@@ -6,6 +6,7 @@ from pathlib import Path
 
 import click
 
+from avo_xai.cli._options import ig_options, method_option
 from avo_xai.cli._common import (
     cluster_options,
     driver_device,
@@ -19,47 +20,21 @@ from avo_xai.cli._common import (
 )
 
 
-def _baseline(ctx, param, value):
-    from avo_xai.attribution.baselines import parse_baseline
-    from avo_xai.errors import AvoXaiError
-
-    try:
-        parse_baseline(value)
-    except AvoXaiError as err:
-        raise click.BadParameter(str(err)) from None
-    return value.strip()
-
-
-def method_option(fn):
-    """``--method``: the attribution method (saliency, consistency)."""
-    from avo_xai.attribution.methods import METHODS
-
-    return click.option("--method", type=click.Choice(list(METHODS)), default="ig", show_default=True,
-                        help="Attribution method (captum): ig, gradients, SmoothGrad/VarGrad over IG, "
-                             "GradientShap, occlusion, segment ablation, Grad-CAM, or AVO's attention.")(fn)
-
-
-def ig_options(fn):
-    """Options shared by every command that attributes (saliency, consistency, trust)."""
-    from avo_xai.attribution.baselines import BASELINES
-    from avo_xai.attribution.targets import TARGETS
-
-    for opt in reversed([
-        click.option("--target", type=click.Choice(TARGETS), default="trans_norm", show_default=True,
-                     help="What IG explains: an se(3) component, a norm, or the frame loss."),
-        click.option("--baseline", default="black", show_default=True, callback=_baseline,
-                     help=f"{', '.join(BASELINES)} (the previous frame twice: no motion visible), or frame-K "
-                          "(frame t-K twice)."),
-        click.option("--steps", type=click.IntRange(2, 4096), default=50, show_default=True,
-                     help="Integration steps (Gauss-Legendre)."),
-        click.option("--tolerance", type=click.FloatRange(0, 1), default=None,
-                     help="Double the steps until both the completeness error and the quadrature error "
-                          "(n against n/2 steps) are at most this (max --max-steps)."),
-        click.option("--max-steps", type=click.IntRange(2, 8192), default=400, show_default=True),
-        click.option("--no-cache", is_flag=True, help="Recompute even if cached attributions exist."),
-    ]):
-        fn = opt(fn)
-    return fn
+def tolerance_sentence(comp, settings) -> str:
+    """What --tolerance achieved on a run's frames: bounded, or where --max-steps stopped first."""
+    tol = settings.tolerance
+    q, c = comp["quadrature_error"], comp["completeness"]
+    met = (c <= tol) & (q <= tol)  # a quadrature error that was not estimated (NaN) is not a bound
+    worst_q = q.max() if q.notna().any() else float("nan")
+    if met.all():
+        return (f"--tolerance {tol:g} bounded both the completeness error and the quadrature error on every "
+                f"frame (n against n/2 steps; worst {worst_q:.2g}, completeness worst {c.max():.2g})")
+    unestimated = int(q.isna().sum())
+    why = (f"; the quadrature error could not be estimated on {unestimated} (--max-steps {settings.max_steps} "
+           f"left no room to double --steps {settings.steps})" if unestimated else "")
+    return (f"warning: --tolerance {tol:g} was NOT reached on {int((~met).sum())} of {len(comp)} frames: --max-steps "
+            f"{settings.max_steps} stopped the doubling first (worst completeness {c.max():.2g}, worst quadrature "
+            f"error {worst_q:.2g}){why}; raise --max-steps or the tolerance")
 
 
 @click.command()
@@ -94,8 +69,8 @@ def saliency(seq, frame_range, models, device, kitti_root, camera, target, basel
     seqs = parse_seqs(seq)
     if out is not None and len(seqs) == 1:  # before anything runs (the built-in data may need rendering first)
         check_result_out(out, "saliency", kitti_root, models)
-    source = resolve_data(kitti_root, seqs)
     settings = IGSettings(target=target, baseline=baseline, steps=steps, tolerance=tolerance, max_steps=max_steps)
+    source = resolve_data(kitti_root, seqs)
     runner = open_runner(workers, ray_address, dev)
     try:
         loaded = load_models(split_list(models, "--models"), driver_device(runner, dev))
@@ -145,11 +120,10 @@ def _saliency_of(seq_id, source, loaded, settings, runner, dev, frame_range, cam
         computed = sum(len(s["computed"]) for s in run.shards if s["model"] == name)
         click.echo(f"{name}: {len(res.frames)} frames by {res.method} ({computed} computed) in "
                    f"{run.seconds[name]:.1f} s ({run.seconds[name] / len(res.frames):.2f} s/frame){quality}; "
-                   f"F(x) - F(baseline) covers {100 * cover.median():.0f}% of F(x) (median)")
-        if settings.tolerance is not None:
-            q = comp["quadrature_error"].dropna()
-            click.echo(f"--tolerance {settings.tolerance:g} bounded both the completeness error and the quadrature "
-                       f"error (n against n/2 steps; worst {q.max() if len(q) else float('nan'):.2g})")
+                   + (f"F(x) - F(baseline) covers {100 * cover.median():.0f}% of F(x) (median)" if cover.notna().any()
+                      else "F(x) is 0 on every frame, so the share of it the maps explain is undefined"))
+        if settings.tolerance is not None and res.method == "ig":
+            click.echo(tolerance_sentence(comp, settings))
     if runner.kind != "serial":
         click.echo(f"{len(run.shards)} shards on {runner.workers} Ray workers in {run.wall_seconds:.1f} s "
                    f"({len(frames) * len(run.models) / max(run.wall_seconds, 1e-9):.2f} frames/s)")

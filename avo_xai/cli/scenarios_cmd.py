@@ -15,7 +15,7 @@ from avo_xai.cli._common import (
     resolve_data,
     split_list,
 )
-from avo_xai.cli.saliency_cmd import ig_options
+from avo_xai.cli._options import ig_options
 
 
 @click.command()
@@ -55,6 +55,7 @@ def scenarios(seq, frame_range, models, device, kitti_root, camera, seg_masks, c
     from avo_xai.cli._common import one_seq
 
     seq_id = one_seq(seq, "scenarios")
+    settings = IGSettings(target=target, baseline=baseline, steps=steps, tolerance=tolerance, max_steps=max_steps)
     source = resolve_data(kitti_root, [seq_id])
     sequence, frames = open_sequence(source, seq_id, camera, frame_range, target)
     if out is None:
@@ -72,7 +73,6 @@ def scenarios(seq, frame_range, models, device, kitti_root, camera, seg_masks, c
         where = f"frame {s.frame}" if s.found else "not found"
         click.echo(f"{s.title}: {where} ({s.reason})")
     loaded = load_models(split_list(models, "--models"), dev)
-    settings = IGSettings(target=target, baseline=baseline, steps=steps, tolerance=tolerance, max_steps=max_steps)
     run = run_scenarios(loaded, sequence, found, settings, cache=None if no_cache else AttributionCache(),
                         data_label=source.label, frames=frames, min_gap=min_gap)
     write_scenarios(run, out, source, which=which)

@@ -11,13 +11,16 @@ from avo_xai.cli._common import device_option, kitti_root_option, resolve_data
 
 
 def parse_size(ctx, param, value):
-    """``HxW`` -> (H, W), or None."""
+    """``HxW`` -> (H, W), or None; a segmenter's input is at least 32 and at most 4096 pixels a side."""
     if value is None:
         return None
-    parts = value.lower().split("x")
-    if len(parts) != 2 or not all(p.strip().isdigit() and int(p) > 0 for p in parts):
-        raise click.BadParameter(f"{value}: give the input size as HxW, e.g. 384x1248")
-    return int(parts[0]), int(parts[1])
+    from avo_xai.cli.synth_cmd import parse_size as parse_hw
+    from avo_xai.errors import AvoXaiError
+
+    try:
+        return parse_hw(value, param.opts[0] if param is not None else "--input-size", low=32, high=(4096, 4096))
+    except AvoXaiError as err:
+        raise click.BadParameter(str(err)) from None
 
 
 def segmenter_options(class_map_name: str = "--class-map", size_name: str = "--input-size"):

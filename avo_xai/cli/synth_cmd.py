@@ -17,14 +17,16 @@ def parse_sequences(text: str) -> list[str]:
     return parse_seqs(text, "--seqs")
 
 
-def parse_size(text: str, option: str = "--size") -> tuple[int, int]:
-    """``"HEIGHTxWIDTH"`` -> (h, w); errors name ``option``, the option the text came from."""
-    try:
-        h, w = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise AvoXaiError(f"{option} {text!r}: give HEIGHTxWIDTH, e.g. 128x416") from None
-    if h < 16 or w < 16 or h > 2000 or w > 4000:
-        raise AvoXaiError(f"{option} {text}: height and width must lie in 16..2000 and 16..4000")
+def parse_size(text: str, option: str = "--size", low: int = 16,
+               high: tuple[int, int] = (2000, 4000)) -> tuple[int, int]:
+    """``"HEIGHTxWIDTH"`` -> (h, w) within ``low``..``high``; errors name ``option``, the option
+    the text came from."""
+    parts = str(text).strip().lower().split("x")
+    if len(parts) != 2 or not all(p.strip().isdigit() for p in parts):
+        raise AvoXaiError(f"{option} {text!r}: give HEIGHTxWIDTH, e.g. 128x416")
+    h, w = (int(v) for v in parts)
+    if not (low <= h <= high[0] and low <= w <= high[1]):
+        raise AvoXaiError(f"{option} {text}: height and width must lie in {low}..{high[0]} and {low}..{high[1]}")
     return h, w
 
 

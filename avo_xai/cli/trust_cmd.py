@@ -14,7 +14,7 @@ from avo_xai.cli._common import (
     resolve_data,
     split_list,
 )
-from avo_xai.cli.saliency_cmd import ig_options
+from avo_xai.cli._options import ig_options
 
 
 @click.command()
@@ -67,6 +67,8 @@ def trust(seq, frame_range, models, methods, device, kitti_root, camera, target,
     from avo_xai.cli._common import one_seq
 
     seq_id = one_seq(seq, "trust")
+    settings = IGSettings(target=target, baseline=baseline, steps=steps, tolerance=tolerance, max_steps=max_steps,
+                          seed=seed)
     source = resolve_data(kitti_root, [seq_id])
     sequence, frames = open_sequence(source, seq_id, camera, frame_range, target)
     if out is None:
@@ -85,8 +87,6 @@ def trust(seq, frame_range, models, methods, device, kitti_root, camera, target,
             raise AvoXaiError("--methods feature_ablation ablates segmentation classes, and this data has no "
                               "masks; drop it from --methods")
         labels = segmentation.labels
-    settings = IGSettings(target=target, baseline=baseline, steps=steps, tolerance=tolerance, max_steps=max_steps,
-                          seed=seed)
     ts = TrustSettings(methods=tuple(method_list), sanity=sanity_frames > 0, sanity_frames=sanity_frames,
                        sanity_steps=sanity_steps, patch=patch, curve_steps=curve_steps,
                        n_random=n_random, road_every=road_every, memory=not no_memory, seed=seed)

@@ -14,13 +14,40 @@ def _val(r: dict) -> str:
             f"{r['val_loss']:.4f} on them)")
 
 
+def _cards() -> list[dict] | None:
+    """The shipped models' cards (weights/cards.json), if every file is the one its card
+    describes (same sha256); None otherwise. Reading them needs no torch."""
+    import hashlib
+    from pathlib import Path
+
+    import avo_xai
+
+    weights = Path(avo_xai.__file__).parent / "models" / "weights"
+    try:
+        rows = json.loads((weights / "cards.json").read_text())["cards"]
+    except (OSError, ValueError, KeyError, TypeError, RecursionError):
+        return None
+    for r in rows:
+        if not isinstance(r, dict) or not isinstance(r.get("file"), str) or "/" in r["file"]:
+            return None
+        path = weights / r["file"]
+        if not path.is_file():
+            return None
+        if hashlib.sha256(path.read_bytes()).hexdigest() != r.get("sha256"):
+            return None
+        r["file"] = str(path)
+    return rows
+
+
 @click.command()
 @click.option("--json", "as_json", is_flag=True, help="Print JSON instead of a table.")
 def zoo(as_json: bool) -> None:
     """List the shipped models."""
-    from avo_xai.models import zoo as zoo_lib
+    rows = _cards()
+    if rows is None:  # no cards, or weights that are not the ones they describe: read the weights
+        from avo_xai.models import zoo as zoo_lib
 
-    rows = zoo_lib.entries()
+        rows = zoo_lib.entries()
     if as_json:
         click.echo(json.dumps(rows, indent=2))
         return

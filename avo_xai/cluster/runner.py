@@ -7,7 +7,10 @@ progress over all frames of all tasks.
 
 from __future__ import annotations
 
+import contextlib
 import os
+import socket
+import warnings
 from collections.abc import Callable, Iterator, Sequence
 from typing import Protocol
 
@@ -17,6 +20,8 @@ from avo_xai.errors import AvoXaiError
 #: how often Ray reruns a task whose worker process died (the task's frames already finished
 #: are in the attribution cache, so a retry recomputes only what was lost)
 TASK_RETRIES = 3
+#: how long the check of --ray-address waits for the head to answer
+ADDRESS_TIMEOUT_S = 5.0
 
 
 class Runner(Protocol):
@@ -85,7 +90,18 @@ class RayRunner:
         self.gpus_per_task = gpus_per_task
         self.retries = retries
         self._started = False
+        if address is not None:
+            _check_address(address)  # seconds, not Ray's endless retries against nothing
+        if workers is not None and address is None:
+            cpus = os.cpu_count() or 1
+            if workers > cpus:
+                # more worker processes than cores only compete for them (and for memory)
+                warnings.warn(f"--workers {workers} is more than the {cpus} CPUs of this machine; running {cpus}",
+                              stacklevel=3)
+                workers = cpus
         if not ray.is_initialized():
+            # a lost head ends the driver within seconds, not after Ray's minute of reconnecting
+            os.environ.setdefault("RAY_gcs_rpc_server_reconnect_timeout_s", "10")
             # workers find the project (and a user's own model files) as the driver does
             env = {"env_vars": {"PYTHONPATH": os.pathsep.join(p for p in (os.getcwd(), os.environ.get("PYTHONPATH", ""))
                                                               if p)}}
@@ -103,7 +119,12 @@ class RayRunner:
                                   "(ray start --head prints it)") from None
             self._started = True
         resources = ray.cluster_resources()
-        self.workers = int(workers or resources.get("CPU", 1))
+        cluster_cpus = int(resources.get("CPU", 1))
+        if workers is not None and workers > cluster_cpus:
+            warnings.warn(f"--workers {workers} is more than the {cluster_cpus} CPUs of the Ray cluster; "
+                          f"running {cluster_cpus}", stacklevel=3)
+            workers = cluster_cpus
+        self.workers = int(workers or cluster_cpus)
         if gpus_per_task and resources.get("GPU", 0) < gpus_per_task:
             raise AvoXaiError(f"--device cuda asks Ray for {gpus_per_task:g} GPU a task, and the cluster has "
                               f"{resources.get('GPU', 0):g}; add GPU nodes or use --device cpu")
@@ -113,6 +134,7 @@ class RayRunner:
         self._warming = [warm.remote() for _ in range(self.workers)]
 
     def share(self, obj):
+        _ship_user_modules(self._ray)
         return self._ray.put(obj)
 
     def map(self, fn, args, weights=None, desc="", progress=True) -> Iterator:
@@ -121,10 +143,14 @@ class RayRunner:
         opts = {"max_retries": self.retries, "num_cpus": 1}
         if self.gpus_per_task:
             opts["num_gpus"] = self.gpus_per_task
+        _ship_user_modules(ray)
         task = ray.remote(fn).options(**opts)
-        pending = {task.remote(*a): w for a, w in zip(args, weights)}
+        lost = (ray.exceptions.RaySystemError, ray.exceptions.WorkerCrashedError, ray.exceptions.NodeDiedError,
+                ray.exceptions.ObjectLostError, ray.exceptions.GetTimeoutError, ConnectionError)
+        pending = {}
         with tqdm(total=sum(weights), desc=desc, unit="frame", disable=not progress) as bar:
             try:
+                pending = {task.remote(*a): w for a, w in zip(args, weights)}
                 while pending:
                     done, _ = ray.wait(list(pending), num_returns=1)
                     for ref in done:
@@ -135,9 +161,15 @@ class RayRunner:
                             raise err.as_instanceof_cause() from None
                         bar.update(w)
                         yield result
+            except lost as err:
+                pending = {}
+                where = f"the Ray cluster at {self.address}" if self.address else "the local Ray cluster"
+                raise AvoXaiError(f"lost {where} ({type(err).__name__}); the frames finished so far are in the "
+                                  "attribution cache: rerun the same command to resume") from None
             finally:
                 for ref in pending:  # an error or an interrupt: stop what is still queued
-                    ray.cancel(ref, force=True)
+                    with contextlib.suppress(Exception):
+                        ray.cancel(ref, force=True)
 
     def close(self) -> None:
         if self._started:
@@ -148,6 +180,32 @@ class RayRunner:
         return {"runner": "ray", "workers": self.workers, "address": self.address or "local",
                 "gpus_per_task": self.gpus_per_task, "task_retries": self.retries,
                 "ray": self._ray.__version__}
+
+
+def _check_address(address: str) -> None:
+    """A one-line error within seconds for an address where no Ray head listens."""
+    if address in ("auto", "local"):
+        return
+    text = address.removeprefix("ray://")
+    host, sep, port = text.rpartition(":")
+    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise AvoXaiError(f"--ray-address {address}: give HOST:PORT with a port from 1 to 65535, as "
+                          "ray start --head prints it")
+    try:
+        with socket.create_connection((host.strip("[]"), int(port)), timeout=ADDRESS_TIMEOUT_S):
+            pass
+    except OSError as err:
+        raise AvoXaiError(f"--ray-address {address}: no Ray head answers there ({err.strerror or type(err).__name__}); "
+                          "start one with ray start --head, or check the address") from None
+
+
+def _ship_user_modules(ray) -> None:
+    """Users' model files exist only in the driver's process: pickle their modules by value, so
+    that the workers get the code with the model instead of importing it by name."""
+    from avo_xai.models.user_module import USER_MODULES
+
+    for module in USER_MODULES.values():
+        ray.cloudpickle.register_pickle_by_value(module)
 
 
 def _warm_up() -> int:

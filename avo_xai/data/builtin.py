@@ -34,7 +34,12 @@ BUILTIN_FRAMES = {
 def cache_dir() -> Path:
     """Root of everything avo-xai caches (built-in data, attributions)."""
     env = os.environ.get(CACHE_ENV)
-    return Path(env).expanduser() if env else Path(platformdirs.user_cache_dir("avo-xai"))
+    root = Path(env).expanduser() if env else Path(platformdirs.user_cache_dir("avo-xai"))
+    if root.exists() and not root.is_dir():
+        where = f"${CACHE_ENV}={env}" if env else str(root)
+        raise DataError(f"the avo-xai cache folder {where} is a file, not a folder; move the file or set "
+                        f"${CACHE_ENV} to a folder")
+    return root
 
 
 def builtin_dir(seed: int = BUILTIN_SEED) -> Path:
@@ -57,8 +62,13 @@ def builtin_spec(seq: str, seed: int = BUILTIN_SEED) -> SequenceSpec:
 @contextlib.contextmanager
 def _locked(root: Path) -> Iterator[None]:
     """One generator at a time per cache folder (parallel test workers, two shells)."""
-    root.mkdir(parents=True, exist_ok=True)
-    with open(root / ".lock", "w") as fh:
+    try:
+        root.mkdir(parents=True, exist_ok=True)
+        fh = open(root / ".lock", "w")
+    except OSError as err:
+        raise DataError(f"cannot render the built-in data into {root} ({err.strerror or type(err).__name__}: "
+                        f"{err.filename or root}); set ${CACHE_ENV} to a writable folder") from None
+    with fh:
         fcntl.flock(fh, fcntl.LOCK_EX)
         try:
             yield

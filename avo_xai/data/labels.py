@@ -202,6 +202,8 @@ class LabelSet:
                             "map") from None
         except (OSError, UnicodeDecodeError) as exc:
             raise DataError(f"class map {path} cannot be read ({exc})") from None
+        except RecursionError:
+            raise DataError(f"class map {path} is nested too deeply to be a class map; give a flat JSON object") from None
         except json.JSONDecodeError as exc:
             raise DataError(f"class map {path} is not valid JSON (line {exc.lineno}: {exc.msg})")\
                 from None

@@ -28,6 +28,7 @@ import hashlib
 import json
 import os
 import re
+import shutil
 import time
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
@@ -44,7 +45,7 @@ BUILTIN_CLASS_MAPS = ("cityscapes-train-ids", "cityscapes-ids")
 MANIFEST_KIND = "segment"
 PREVIEW_DIR = "preview"
 PREVIEW_ALPHA = 0.55  # weight of the class colours over the frame in the previews
-CACHE_VERSION = 1
+CACHE_VERSION = 2  # 2: keyed by the class lookup and the processor too
 _LISTED = 10  # names shown in an error before "... (N in all)"
 
 #: Cityscapes label id -> (name, colour), for the evaluated and void classes stored in masks
@@ -102,6 +103,8 @@ def read_class_map(path: str | os.PathLike) -> dict[str, str | int]:
                         f"to Cityscapes classes, or one of {', '.join(BUILTIN_CLASS_MAPS)}") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise DataError(f"class map {path} cannot be read ({exc})") from None
+    except RecursionError:
+        raise DataError(f"class map {path} is nested too deeply to be a class map; give a flat JSON object") from None
     except json.JSONDecodeError as exc:
         raise DataError(f"class map {path} is not valid JSON (line {exc.lineno}: {exc.msg})") from None
     if not isinstance(doc, dict) or not doc:
@@ -117,10 +120,17 @@ def cityscapes_lookup(id2label: Mapping[int, str], class_map: Mapping[str, Any] 
     encodes (model label name -> Cityscapes class name), from the model's ``id2label`` and an
     optional class map (see the module docstring). Every name that cannot be placed is listed
     in one :class:`DataError`; ``source`` and ``class_map_option`` only word the messages."""
-    labels = {int(k): str(v) for k, v in id2label.items()}
+    try:
+        labels = {int(k): str(v) for k, v in id2label.items()}
+    except (TypeError, ValueError, OverflowError):
+        raise DataError(f"{source}: config.id2label has keys that are not class indices; give a "
+                        "semantic-segmentation model") from None
     if not labels or min(labels) < 0:
         raise DataError(f"{source} has no classes (config.id2label is empty or has negative ids); "
                         "give a semantic-segmentation model")
+    if max(labels) >= MAX_CLASSES:
+        raise DataError(f"{source}: config.id2label has class index {max(labels)}, beyond the {MAX_CLASSES} "
+                        "classes of any segmentation model; fix config.json")
     where = "class map"
     explicit: dict[int, int] = {}
     if isinstance(class_map, str) and class_map in BUILTIN_CLASS_MAPS:
@@ -231,6 +241,9 @@ def _quiet_transformers(transformers):
 
 
 _HUB_NAME = re.compile(r"[A-Za-z0-9][\w.-]*(/[\w.-]+)?")
+#: class indices of a segmenter are below this (ADE20K has 150, Mapillary 124): a larger one in a
+#: config is a mistake, and the lookup table would take its size in memory
+MAX_CLASSES = 65536
 WEIGHT_SUFFIXES = (".safetensors", ".bin", ".pt", ".pth", ".h5", ".msgpack")
 
 
@@ -309,9 +322,9 @@ class HFSegmenter:
         lookup, mapping = cityscapes_lookup(model.config.id2label, class_map, source=f"segmenter {where}",
                                             class_map_option=class_map_option)
         files = {}
-        if local:
+        if local:  # the weights and every configuration (id2label, the processor's settings)
             files = {p.name: sha256_file(p) for p in sorted(folder.iterdir())
-                     if p.is_file() and p.suffix in WEIGHT_SUFFIXES}
+                     if p.is_file() and (p.suffix in WEIGHT_SUFFIXES or p.suffix == ".json")}
         revision = getattr(model.config, "_commit_hash", None)
         return cls(model, processor, lookup, mapping, str(folder.resolve()) if local else text, device=device,
                    size=size, files=files, revision=revision)
@@ -320,7 +333,10 @@ class HFSegmenter:
         """What a manifest records about this segmenter."""
         return {"type": "transformers", "model": self.source, "architecture": type(self.model).__name__,
                 "weights_sha256": self.files, "revision": self.revision, "input_size": list(self.size or ()),
-                "processor": type(self.processor).__name__, "id2label_to_cityscapes": self.mapping}
+                "processor": type(self.processor).__name__, "id2label_to_cityscapes": self.mapping,
+                # class index -> Cityscapes id: what the masks depend on (a swapped id2label keeps the names)
+                "lookup_sha256": hashlib.sha256(np.ascontiguousarray(self.lookup).tobytes()).hexdigest()[:16],
+                "processor_config": _processor_config(self.processor)}
 
     def __call__(self, images: np.ndarray | Sequence[np.ndarray]) -> np.ndarray:
         """Label maps ``uint8 (N, H, W)`` in Cityscapes label ids for RGB ``uint8 (N, H, W, 3)``."""
@@ -480,10 +496,37 @@ def cached_masks(sequence, frames: Iterable[int], segmenter: Segmenter, batch: i
              "files": [_file_ident(Path(sequence.frame_path(i))) for i in frames]}
     key = hashlib.sha256(json.dumps(ident, sort_keys=True, default=str).encode()).hexdigest()[:24]
     folder = cache_dir() / "segments" / key
-    if (folder / "manifest.json").is_file():
+    if _masks_intact(folder, frames):
         return folder, True
+    if folder.exists():  # a deleted, damaged or foreign entry: segmented again
+        shutil.rmtree(folder, ignore_errors=True)
     write_masks(sequence, frames, segmenter, folder, batch=batch, previews=False, progress=progress)
     return folder, False
+
+
+def _masks_intact(folder: Path, frames: list[int]) -> bool:
+    """Whether a cached masks folder holds a readable uint8 label mask for every frame."""
+    try:
+        manifest = json.loads((folder / "manifest.json").read_text())
+        names = {int(k): v for k, v in manifest["masks"].items()}
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return False
+    for f in frames:
+        name = names.get(f)
+        if not isinstance(name, str) or "/" in name or "\\" in name:
+            return False
+        m = cv2.imread(str(folder / name), cv2.IMREAD_UNCHANGED)
+        if m is None or m.ndim != 2 or m.dtype != np.uint8:
+            return False
+    return True
+
+
+def _processor_config(processor) -> str | None:
+    """A hash of the image processor's settings (resize, normalisation), which the masks depend on."""
+    try:
+        return hashlib.sha256(processor.to_json_string().encode()).hexdigest()[:16]
+    except Exception:  # a processor without transformers' serialisation
+        return None
 
 
 def _file_ident(path: Path) -> list:

@@ -55,6 +55,29 @@ def _onnx_xi(session, model: VONet, stack: FrameStack, progress: bool) -> np.nda
     return np.asarray(xis, dtype=np.float64)
 
 
+def _own_trajectory(model, own, xi: np.ndarray, natives, start: np.ndarray) -> np.ndarray | None:
+    """A model's own pose composition, checked: (N+1, 4, 4) or (N+1, 3, 4) finite poses, or None."""
+    who = getattr(model, "name", None) or getattr(model, "arch", None) or type(model).__name__
+    try:
+        poses = own(xi, natives, start)
+        if poses is None:
+            return None
+        poses = np.asarray(poses, dtype=np.float64)
+    except Exception as err:
+        raise AvoXaiError(f"{who}: its trajectory(xi, natives, start) failed or returned no array of poses "
+                          f"({type(err).__name__}); return (N+1, 4, 4) poses, or None to integrate xi") from None
+    n = len(xi) + 1
+    if poses.shape not in ((n, 4, 4), (n, 3, 4)):
+        raise AvoXaiError(f"{who}: its trajectory() returned an array of shape {poses.shape}, not ({n}, 4, 4) for "
+                          f"{len(xi)} steps; return one pose a frame, or None to integrate xi")
+    if not np.isfinite(poses).all():
+        raise NumericalError(f"{who}: its trajectory() returned poses that are not finite (NaN or inf); fix the "
+                             "model's composition, or return None to integrate xi")
+    if poses.shape[1] == 3:
+        poses = np.concatenate([poses, np.tile([[[0.0, 0.0, 0.0, 1.0]]], (n, 1, 1))], axis=1)
+    return poses
+
+
 def predict_sequence(model: VOModel, stack: FrameStack, backend: str = "torch",
                      onnx_path: str | Path | None = None, start_pose: np.ndarray | None = None,
                      batch: int = 16, progress: bool = True) -> SequencePrediction:
@@ -83,7 +106,7 @@ def predict_sequence(model: VOModel, stack: FrameStack, backend: str = "torch",
                              f"{stack.sequence.seq}; check the checkpoint and the input images")
     start = np.eye(4) if start_pose is None else np.asarray(start_pose, float)
     own = getattr(model, "trajectory", None)
-    poses = own(xi, natives, start) if own is not None and natives is not None else None
+    poses = _own_trajectory(model, own, xi, natives, start) if own is not None and natives is not None else None
     if poses is None:
         poses = integrate_xi(xi, start=start)
     return SequencePrediction(seq=stack.sequence.seq, frames=stack.frames, xi=xi, poses=poses,

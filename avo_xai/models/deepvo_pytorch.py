@@ -38,6 +38,7 @@ from torch import nn
 
 from avo_xai.errors import CheckpointError
 from avo_xai.geometry.se3 import se3_inverse, se3_log
+from avo_xai.models.contract import check_input_size
 from avo_xai.models.protocol import ContextSpec, ModelCard
 
 #: The encoder blocks of DeepVO-pytorch's model.py: name, kernel, stride (padding (k-1)//2).
@@ -269,17 +270,24 @@ class DeepVOPytorch(nn.Module):
 
 
 # -- loading -----------------------------------------------------------------------------------------
+#: bounds on what a file's shapes may ask for before the network is built (the original has an
+#: LSTM of 1000 units on conv6's 1024 channels; its LSTM holds about 0.13 G weights at 184x608)
+MAX_HIDDEN = 8192
+MAX_WIDTH = 8192
+MAX_LSTM_PARAMS = 1_000_000_000
+
+
 def parse_deepvo_pytorch_spec(spec: str) -> tuple[Path, tuple[int, int]]:
     """``deepvo-pytorch:PATH[:HxW]`` -> (path, (H, W)); the size defaults to 184x608 (params.py)."""
     body = spec[len(SPEC_PREFIX):] if spec.startswith(SPEC_PREFIX) else spec
     path, sep, tail = body.rpartition(":")
     size = DEFAULT_INPUT_SIZE
-    if sep and re.fullmatch(r"\d+[xX]\d+", tail):
+    if sep and re.fullmatch(r"-?\d+[xX]-?\d+", tail):
         h, w = (int(v) for v in re.split("[xX]", tail))
         if h < 1 or w < 1:
             raise CheckpointError(f"--models {spec}: the input size {tail} must be positive; give HxW, e.g. 184x608")
-        size = (h, w)
-    elif sep and re.fullmatch(r"[\dxX]+", tail):
+        size = check_input_size((h, w), f"--models {spec}")
+    elif sep and re.fullmatch(r"[-\dxX]+", tail):
         raise CheckpointError(f"--models {spec}: {tail!r} is not an input size; give deepvo-pytorch:PATH:HxW, "
                               "e.g. :184x608")
     else:
@@ -333,7 +341,7 @@ def load_deepvo_pytorch(path, input_size: tuple[int, int] = DEFAULT_INPUT_SIZE) 
     from avo_xai.models.checkpoint import sha256_of
 
     path = Path(path).expanduser()
-    size = (int(input_size[0]), int(input_size[1]))
+    size = check_input_size(input_size, f"DeepVO-pytorch input size for {path}")
     if not path.is_file():
         raise CheckpointError(f"DeepVO-pytorch checkpoint {path} does not exist; give deepvo-pytorch:PATH[:HxW]")
     try:
@@ -348,6 +356,12 @@ def load_deepvo_pytorch(path, input_size: tuple[int, int] = DEFAULT_INPUT_SIZE) 
     if bad:
         raise CheckpointError(f"{path}: {_first(bad)} of the state_dict are not tensors; not a DeepVO-pytorch "
                               "checkpoint")
+    # a saved state_dict holds its values: tensors whose shapes claim more than their storage
+    # (stride 0, expanded) are not weights, and sizing a network from them would allocate that much
+    hollow = [k for k, v in state.items() if v.numel() and v.untyped_storage().nbytes() < v.numel() * v.element_size()]
+    if hollow:
+        raise CheckpointError(f"{path}: {_first(hollow)} claim more values than the file stores (expanded "
+                              "tensors); not a saved DeepVO-pytorch state_dict")
 
     # strict keys against the repository's layout (widths do not change key names)
     expected = set(DeepVOPytorchNet((64, 64), hidden=1, widths=(1,) * len(LAYERS)).state_dict())
@@ -369,6 +383,14 @@ def load_deepvo_pytorch(path, input_size: tuple[int, int] = DEFAULT_INPUT_SIZE) 
         raise CheckpointError(f"{path}: rnn.weight_hh_l0 has shape {tuple(w_hh.shape)}, not (4*hidden, hidden) "
                               "of an LSTM; not a DeepVO-pytorch checkpoint")
     hidden = int(w_hh.shape[1])
+    if not 1 <= hidden <= MAX_HIDDEN or not all(1 <= c <= MAX_WIDTH for c in widths):
+        raise CheckpointError(f"{path}: the file's shapes give an LSTM of {hidden} units and conv widths "
+                              f"{min(widths)}..{max(widths)}, outside any DeepVO-pytorch model (1..{MAX_HIDDEN} units, "
+                              f"1..{MAX_WIDTH} channels); the file is damaged or of another architecture")
+    lstm_params = 4 * hidden * (widths[-1] * math.prod(encoder_grid(size)) + hidden + 2) + 4 * hidden * (2 * hidden + 2)
+    if lstm_params > MAX_LSTM_PARAMS:
+        raise CheckpointError(f"{path}: at {size[0]}x{size[1]} its LSTM would hold {lstm_params / 1e9:.1f} G weights; "
+                              "give the input size the model was trained at (deepvo-pytorch:PATH:HxW)")
     net = DeepVOPytorchNet(size, hidden=hidden, widths=widths)
     width = int(w_ih.shape[1])
     if width != net.lstm_input:

@@ -37,15 +37,32 @@ def load_model(spec: str, device: torch.device | str = "cpu") -> tuple[VOModel, 
     return model.to(device).eval(), card
 
 
+#: a model's name names its files and folders in a result: longer stems are shortened (with a
+#: hash of the full one, so that two long names stay apart) to keep every file name legal
+MAX_STEM = 64
+
+
+def _short(stem: str) -> str:
+    if len(stem) <= MAX_STEM and not set(stem) & set("/\\\0"):
+        return stem
+    import hashlib
+
+    clean = "".join("_" if c in "/\\\0" else c for c in stem)
+    return f"{clean[:MAX_STEM - 9]}-{hashlib.sha256(stem.encode()).hexdigest()[:8]}"
+
+
 def display_name(spec: str, card) -> str:
-    """Short name for tables and figures: the zoo name, else kind and file stem."""
+    """Short name for tables, figures and file names: the zoo name, else kind and file stem."""
     from avo_xai.models import zoo
 
     if spec in zoo.ZOO:
         return spec
     kind = getattr(card, "kind", None)
     if kind == "deepvo-pytorch":
-        return f"deepvo-pytorch:{Path(card.path).stem}"
+        return f"deepvo-pytorch:{_short(Path(card.path).stem)}"
     if kind == "python":
-        return f"python:{Path(card.path).stem}"
-    return zoo.display_name(spec, card)
+        factory = (card.provenance or {}).get("factory", "build")
+        return f"python:{_short(Path(card.path).stem)}" + (f":{_short(factory)}" if factory != "build" else "")
+    name = zoo.display_name(spec, card)
+    arch, _, stem = name.partition(":")
+    return f"{arch}:{_short(stem)}" if stem else _short(name)

@@ -139,9 +139,16 @@ class ModuleAdapter(torch.nn.Module):
         self.module = module
         self.name = name
         size = getattr(module, "input_size", None)
-        if size is None or len(tuple(size)) != 2:
+        try:
+            size = tuple(size)
+        except TypeError:
+            raise TypeError(f"{name} has no input_size (H, W) attribute") from None
+        if len(size) != 2:
             raise TypeError(f"{name} has no input_size (H, W) attribute")
-        self.input_size = (int(size[0]), int(size[1]))
+        try:
+            self.input_size = (int(size[0]), int(size[1]))
+        except (TypeError, ValueError):  # kept as given: the contract check names it
+            self.input_size = size
         if not callable(getattr(module, "step", None)):
             raise TypeError(f"{name} has no step(pair, state) method")
         context = getattr(module, "context", ContextSpec("sequence"))
@@ -163,7 +170,11 @@ class ModuleAdapter(torch.nn.Module):
     def step(self, pair: torch.Tensor, state: State) -> tuple[torch.Tensor, State]:
         out = self.module.step(pair, state)
         if not (isinstance(out, tuple) and len(out) == 2):
-            raise TypeError(f"{self.name}.step must return (xi, state), got {type(out).__name__}")
+            from avo_xai.errors import CheckpointError
+
+            got = f"{len(out)} values" if isinstance(out, tuple) else f"a {type(out).__name__}"
+            raise CheckpointError(f"{self.name}: step must return (xi, state), and it returned {got}; see "
+                                  "'Explaining your own model' in the README")
         return out
 
     def to_xi(self, native: torch.Tensor, reference: torch.Tensor | None = None) -> torch.Tensor:

@@ -13,9 +13,11 @@ import importlib.util
 import sys
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from avo_xai.errors import CheckpointError
+from avo_xai.models.contract import check_contract, check_target_cov
 from avo_xai.models.protocol import ModelCard, VOModel, as_vo_model
 
 DEFAULT_FACTORY = "build"
@@ -36,14 +38,27 @@ def parse_python_spec(spec: str) -> tuple[Path, str]:
     return Path(path).expanduser(), factory
 
 
-def _model_sha256(path: Path, net: torch.nn.Module) -> str:
+def _model_sha256(path: Path, net: torch.nn.Module, factory: str, fingerprint: str, target_cov) -> str:
     import hashlib
 
     h = hashlib.sha256(path.read_bytes())
+    h.update(f"factory={factory} probe={fingerprint}".encode())
+    if target_cov is not None:
+        h.update(np.ascontiguousarray(target_cov, dtype=np.float64).tobytes())
     for key, value in net.state_dict().items():
         h.update(key.encode())
         h.update(value.detach().cpu().contiguous().numpy().tobytes())
     return h.hexdigest()
+
+
+#: the modules of users' model files loaded in this process, by name (see register_user_module)
+USER_MODULES: dict[str, object] = {}
+
+
+def register_user_module(module) -> None:
+    """Remember a user's model module, so that a runner can ship it to its workers by value (the
+    workers cannot import it by name: it exists only in this process)."""
+    USER_MODULES[module.__name__] = module
 
 
 def load_python_model(spec: str) -> tuple[VOModel, ModelCard]:
@@ -59,6 +74,10 @@ def load_python_model(spec: str) -> tuple[VOModel, ModelCard]:
     sys.modules[name] = module  # dataclasses and pickling look the module up by name
     try:
         module_spec.loader.exec_module(module)
+    except SystemExit as err:  # a script's sys.exit() must not end avo-xai with its status
+        sys.modules.pop(name, None)
+        raise CheckpointError(f"importing {path} called sys.exit({err.code!r}); a model file must only define "
+                              f"{factory}() (put script code under if __name__ == '__main__':)") from None
     except Exception as err:
         sys.modules.pop(name, None)
         raise CheckpointError(f"importing {path} failed ({type(err).__name__}: {err}); fix the file") from None
@@ -68,16 +87,26 @@ def load_python_model(spec: str) -> tuple[VOModel, ModelCard]:
                               "another as python:FILE.py:FACTORY")
     try:
         net = build()
+    except SystemExit as err:
+        raise CheckpointError(f"{path}: {factory}() called sys.exit({err.code!r}); it must return the model") from None
     except Exception as err:
         raise CheckpointError(f"{path}: {factory}() failed ({type(err).__name__}: {err}); fix the file") from None
     if not isinstance(net, torch.nn.Module):
         raise CheckpointError(f"{path}: {factory}() returned a {type(net).__name__}, not a torch.nn.Module")
+    who = f"{path.name}:{factory}"
     try:
-        model = as_vo_model(net, name=f"{path.name}:{factory}")
+        model = as_vo_model(net, name=who)
     except (TypeError, ValueError) as err:
         raise CheckpointError(f"{path}: {err}; see 'Explaining your own model' in the README") from None
+    target_cov = check_target_cov(getattr(net, "target_cov", None), who)
+    model.eval()
+    report = check_contract(model, who)
+    register_user_module(module)
     # the file and the weights the factory loaded (from wherever) identify the model's results
-    card = ModelCard(kind="python", arch=f"{path.stem}", path=path, sha256=_model_sha256(path, net),
-                     input_size=model.input_size, target_cov=getattr(net, "target_cov", None),
-                     provenance={"file": str(path), "factory": factory})
+    # ... and what the model computes: the factory, the target covariance and the probe's outputs
+    # and gradients, which see the modules the file imports and the code the weights run through
+    sha = _model_sha256(path, net, factory, report.fingerprint, target_cov)
+    card = ModelCard(kind="python", arch=f"{path.stem}", path=path, sha256=sha, input_size=model.input_size,
+                     target_cov=target_cov, provenance={"file": str(path), "factory": factory,
+                                                        "probe_fingerprint": report.fingerprint})
     return model.eval(), card

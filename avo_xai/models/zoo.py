@@ -67,6 +67,26 @@ def _paper_val_loss(prov: dict) -> float | None:
     return prov.get("val_loss")
 
 
+CARDS_FILE = WEIGHTS_DIR / "cards.json"
+
+
+def write_cards(extra: dict[str, dict] | None = None) -> Path:
+    """Write ``weights/cards.json``: the rows of :func:`entries` (and ``extra`` per model, e.g.
+    its input-dependence summary), which ``avo-xai zoo`` lists without loading torch. Run it
+    whenever the shipped weights change; the listing checks each file's sha256 against it."""
+    import json
+
+    from avo_xai._fs import atomic_file
+
+    rows = entries()
+    for r in rows:
+        r["file"] = Path(r["file"]).name  # beside the cards, wherever the package is installed
+        r.update((extra or {}).get(r["name"], {}))
+    with atomic_file(CARDS_FILE) as fh:
+        fh.write(json.dumps({"cards": rows}, indent=1, default=float) + "\n")
+    return CARDS_FILE
+
+
 def entries() -> list[dict]:
     """One row per shipped model: name, architecture, configuration, data, metrics, sha256."""
     rows = []

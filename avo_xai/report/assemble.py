@@ -6,7 +6,7 @@ from pathlib import Path
 
 from avo_xai._fs import atomic_dir, check_output_dir, check_output_file
 from avo_xai.report.html import Section, key_values, render_report
-from avo_xai.report.sections import KINDS, figures, sections
+from avo_xai.report.sections import KINDS, Layout, figures, sections
 from avo_xai.results import build_manifest, read_manifest, write_manifest
 
 
@@ -24,8 +24,9 @@ def assemble(folders: list[str | Path], out: str | Path, fmt: str = "html", titl
         check_output_file(target, folders)
         body = [Section("Contents", tables=[key_values({f"{k + 1}. {m['kind']}": str(f) for k, (f, m) in
                                                        enumerate(zip(folders, manifests))})])]
-        for f in folders:
-            body += sections(f, compact=True)
+        # every section of every part, its frame viewer and animation included
+        for k, f in enumerate(folders):
+            body += sections(f, layout=Layout(report_dir=target.parent.resolve(), viewer_id=f"frame-viewer-{k + 1}"))
         if target.parent != Path("."):
             target.parent.mkdir(parents=True, exist_ok=True)
         return render_report(target, title, body, subtitle=f"assembled from {len(folders)} result folders")

@@ -107,7 +107,7 @@ def _pattern(path: Path, name, pattern) -> str:
 def _from_json(folder: Path, path: Path) -> FrameIndex:
     try:
         value = json.loads(path.read_text(encoding="utf-8"))
-    except (UnicodeDecodeError, ValueError) as err:
+    except (UnicodeDecodeError, ValueError, RecursionError) as err:
         raise _bad(path, f"is not valid JSON ({err})") from None
     except OSError as err:
         raise _bad(path, f"cannot be read ({err.strerror or err})") from None
@@ -141,7 +141,7 @@ def _from_panels(folder: Path) -> FrameIndex:
                           f"incomplete result; {_RERUN}")
     try:
         manifest = json.loads((folder / MANIFEST).read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, ValueError):
+    except (OSError, UnicodeDecodeError, ValueError, RecursionError):
         manifest = {}
     params = manifest.get("parameters") if isinstance(manifest, dict) else None
     name = params.get("map", "combined") if isinstance(params, dict) else "combined"
@@ -291,7 +291,7 @@ def embedded_size(folder: str | Path) -> int:
 
 
 def viewer_section(folder: str | Path, embed: bool | None = None, report_dir: str | Path | None = None,
-                   budget: float | None = None, progress: bool = True) -> Section:
+                   budget: float | None = None, progress: bool = True, viewer_id: str = "frame-viewer") -> Section:
     """A report section that browses every frame's panel of a saliency result folder.
 
     ``embed``: True embeds every panel as a JPEG data URI (the report stands alone), False
@@ -322,7 +322,7 @@ def viewer_section(folder: str | Path, embed: bool | None = None, report_dir: st
     if len(order) > 1:
         text.append("The map buttons switch between the magnitude map (red: |attribution|) and the signed map "
                     "(red: evidence for more of the target, blue: for less), on one colour scale each.")
-    return Section("Frame by frame", text=text, viewer=Viewer(id="frame-viewer", data=data,
+    return Section("Frame by frame", text=text, viewer=Viewer(id=viewer_id, data=data,
                                                               caption="the table: this frame's row of each model"))
 
 

@@ -5,7 +5,10 @@ from __future__ import annotations
 
 import base64
 import json
+import os
+from dataclasses import dataclass
 from pathlib import Path
+from urllib.parse import quote
 
 import cv2
 import pandas as pd
@@ -80,7 +83,7 @@ def _json(folder: Path, name: str, kind: type):
         raise ResultError(f"{p} is missing, so {folder} is an incomplete result; {_RERUN}")
     try:
         value = json.loads(p.read_text())
-    except (UnicodeDecodeError, ValueError) as err:
+    except (UnicodeDecodeError, ValueError, RecursionError) as err:
         raise ResultError(f"{p} is not valid JSON ({err}); {_RERUN}") from None
     if not isinstance(value, kind):
         raise ResultError(f"{p} holds a JSON {type(value).__name__}, not a {kind.__name__}; {_RERUN}")
@@ -182,15 +185,26 @@ def _figure_sections(folder: Path) -> list[Figure]:
 
 
 # -- sections -------------------------------------------------------------------------------------
-def sections(folder: str | Path, compact: bool = False) -> list[Section]:
-    """The report sections of a result folder; ``compact`` leaves out animations and per-frame
-    tables (for assembled reports that should stay small)."""
+@dataclass(frozen=True)
+class Layout:
+    """How a folder's sections go into a page: ``compact`` leaves out animations, viewers and
+    per-frame tables; ``report_dir`` is where the page goes (panels that are not embedded are
+    linked relative to it; default: the folder); ``viewer_id`` tells the page's viewers apart."""
+
+    compact: bool = False
+    report_dir: Path | None = None
+    viewer_id: str = "frame-viewer"
+
+
+def sections(folder: str | Path, compact: bool = False, layout: Layout | None = None) -> list[Section]:
+    """The report sections of a result folder, laid out by ``layout`` (or ``compact``)."""
     folder = Path(folder)
+    layout = layout or Layout(compact=compact)
     m = read_manifest(folder, KINDS)
     builder = {"saliency": _saliency, "loss": _loss, "consistency": _consistency, "evaluate": _evaluate,
                "trust": _trust, "scenarios": _scenarios}[m["kind"]]
     try:
-        return builder(folder, m, compact)
+        return builder(folder, m, layout)
     except AvoXaiError:
         raise
     except _DAMAGE as err:
@@ -247,7 +261,8 @@ def _moving(folder: Path, origin: str) -> list[Section]:
         *(["Difference of the ratio between models:"] + diffs if diffs else [])], tables=[table(mv, index=False)])]
 
 
-def _saliency(folder: Path, m: dict, compact: bool) -> list[Section]:
+def _saliency(folder: Path, m: dict, layout: Layout) -> list[Section]:
+    compact = layout.compact
     from avo_xai.report.frame_viewer import ANIMATION_BUDGET, per_frame_table, prediction_sections, viewer_section
 
     p = _parameters(folder, m, "seq", "frames", "target", "baseline", "steps", "clip_percentile", "clip_value")
@@ -263,8 +278,9 @@ def _saliency(folder: Path, m: dict, compact: bool) -> list[Section]:
             figs.append(Figure(f"data:{mime};base64," + base64.b64encode(anim.read_bytes()).decode("ascii"),
                                f"animation of frames {p['frames']}"))
         else:  # a long run's animation stays a file beside the report, which stays small
-            anim_links.append((f"animation of frames {p['frames']} ({anim.name}, {size / 1e6:.0f} MB, beside this "
-                               "report)", anim.name))
+            href = anim.name if layout.report_dir is None else Path(os.path.relpath(anim.resolve(), layout.report_dir)).as_posix()
+            anim_links.append((f"animation of frames {p['frames']} ({anim.name}, {size / 1e6:.0f} MB, in "
+                               f"{'this folder' if layout.report_dir is None else folder})", quote(href)))
     methods = m.get("methods") or ["ig"]
     ig = methods == ["ig"]
     agg = {"completeness": ["median", "max"]} if ig else {}
@@ -288,7 +304,7 @@ def _saliency(folder: Path, m: dict, compact: bool) -> list[Section]:
             f"to the native frame size; one colour scale (the {p['clip_percentile']:g}th percentile, "
             f"{p['clip_value']:.3g}) is shared by every frame and model."], figures=figs, links=anim_links,
             banners=banners),
-        *([] if compact else [viewer_section(folder)]),
+        *([] if compact else [viewer_section(folder, report_dir=layout.report_dir, viewer_id=layout.viewer_id)]),
         *prediction_sections(folder, compact),
         *_moving(folder, m.get("moving_origin", "")),
         *linked_trust(folder),
@@ -316,7 +332,7 @@ def _png_uri(path: Path, width: int | None = None) -> str:
     return png_data_uri(buf.tobytes())
 
 
-def _scenarios(folder: Path, m: dict, compact: bool) -> list[Section]:
+def _scenarios(folder: Path, m: dict, layout: Layout) -> list[Section]:
     p = _parameters(folder, m, "seq", "dpi")
     scen = _csv(folder, "scenarios.csv")
     summary = _csv(folder, "prediction_summary.csv", required=False)
@@ -344,11 +360,13 @@ def _scenarios(folder: Path, m: dict, compact: bool) -> list[Section]:
     ]
 
 
-def _trust(folder: Path, m: dict, compact: bool) -> list[Section]:
+def _trust(folder: Path, m: dict, layout: Layout) -> list[Section]:
+    compact = layout.compact
     return [*trust_sections(folder, m, compact, _csv, difference_sentence, INTERVALS_NOTE), _provenance(m)]
 
 
-def _loss(folder: Path, m: dict, compact: bool) -> list[Section]:
+def _loss(folder: Path, m: dict, layout: Layout) -> list[Section]:
+    compact = layout.compact
     p = _parameters(folder, m, "seq", "frames")
     return [
         Section(f"Loss trace: sequence {p['seq']}, frames {p['frames']}", text=[
@@ -377,7 +395,8 @@ def _banners(folder: Path, m: dict) -> list[str]:
     return banners
 
 
-def _consistency(folder: Path, m: dict, compact: bool) -> list[Section]:
+def _consistency(folder: Path, m: dict, layout: Layout) -> list[Section]:
+    compact = layout.compact
     from avo_xai.report.frame_viewer import prediction_sections
 
     p = _parameters(folder, m, "seq", "frames")
@@ -398,7 +417,7 @@ def _consistency(folder: Path, m: dict, compact: bool) -> list[Section]:
     ]
 
 
-def _evaluate(folder: Path, m: dict, compact: bool) -> list[Section]:
+def _evaluate(folder: Path, m: dict, layout: Layout) -> list[Section]:
     t1 = _csv(folder, "table1.csv", index_col=0)
     records = _json(folder, "metrics.json", list)
     if not all(isinstance(r, dict) and "model" in r and "seq" in r for r in records):

@@ -100,21 +100,51 @@ def signed_overlay(rgb: np.ndarray, signed: np.ndarray, clip: float, strength: f
     return _blend(rgb, signed, clip, strength, desaturate, signed=True)
 
 
+_FONT, _SCALE, _MARGIN = cv2.FONT_HERSHEY_SIMPLEX, 0.5, 6
+
+
+def wrap_caption(text: str, width: int) -> list[str]:
+    """The lines of ``text`` (split at its newlines), each broken at spaces so that it fits
+    ``width`` pixels in the caption font; a word longer than the width is cut by characters."""
+    room = max(width - 2 * _MARGIN, 1)
+
+    def fits(s: str) -> bool:
+        return cv2.getTextSize(s, _FONT, _SCALE, 1)[0][0] <= room
+
+    out: list[str] = []
+    for para in text.split("\n"):
+        line = ""
+        for word in para.split(" "):
+            trial = f"{line} {word}" if line else word
+            if fits(trial):
+                line = trial
+                continue
+            if line:
+                out.append(line)
+            while not fits(word) and len(word) > 1:  # a single word wider than the panel
+                cut = max(k for k in range(1, len(word) + 1) if fits(word[:k]) or k == 1)
+                out.append(word[:cut])
+                word = word[cut:]
+            line = word
+        out.append(line)
+    return out
+
+
 def label_image(rgb: np.ndarray, text: str, height: int = 22, lines: int | None = None) -> np.ndarray:
     """Add a caption strip above an RGB image, a line of ``height`` pixels for each line of
-    ``text`` (at least ``lines``)."""
-    parts = text.split("\n")
+    ``text`` wrapped to the image's width (at least ``lines``)."""
+    parts = wrap_caption(text, rgb.shape[1])
     n = max(len(parts), lines or 1)
     strip = np.full((height * n, rgb.shape[1], 3), 255, np.uint8)
     for k, line in enumerate(parts):
-        cv2.putText(strip, line, (6, height * (k + 1) - 7), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (20, 20, 20), 1,
-                    cv2.LINE_AA)
+        cv2.putText(strip, line, (_MARGIN, height * (k + 1) - 7), _FONT, _SCALE, (20, 20, 20), 1, cv2.LINE_AA)
     return np.vstack([strip, rgb])
 
 
 def side_by_side(panels: Sequence[tuple[str, np.ndarray]], gap: int = 6) -> np.ndarray:
-    """Captioned RGB panels in a row (AVO | DeepVO ...), padded to one height."""
-    lines = max(title.count("\n") + 1 for title, _ in panels)
+    """Captioned RGB panels in a row (AVO | DeepVO ...), padded to one height; every caption
+    is wrapped to its panel's width, so that no number is cut at the edge."""
+    lines = max(len(wrap_caption(title, img.shape[1])) for title, img in panels)
     captioned = [label_image(img, title, lines=lines) for title, img in panels]
     h = max(p.shape[0] for p in captioned)
     out = []
