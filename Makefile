@@ -23,6 +23,7 @@ demo: $(STAMP)
 	$(VENV)/bin/avo-xai demo
 
 test: $(STAMP)
+	$(VENV)/bin/lint-imports
 	$(PY) -m pytest -n 2 --dist loadgroup tests
 
 clean-venv:

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import hashlib
 import os
 import re
 import secrets
@@ -330,3 +331,12 @@ def _move_into_place(tmp: Path, path: Path) -> None:
         os.replace(old, path)  # put the previous result back
         raise
     shutil.rmtree(old, ignore_errors=True)
+
+
+def sha256_of(path: str | os.PathLike) -> str:
+    """The sha256 (hex) of a file, read a MiB at a time."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()

@@ -9,6 +9,8 @@ import os
 import platform
 import sys
 import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
 from importlib import metadata
 from pathlib import Path
 
@@ -17,9 +19,6 @@ from avo_xai._hardware import cpu_has_native_bf16, cpu_name
 from avo_xai.errors import ResultError
 
 MANIFEST = "manifest.json"
-# every kind of folder avo-xai writes with a manifest; only these may be replaced by a new run
-# (``report`` is the folder of PNG sheets of ``avo-xai report --format png``)
-RESULT_KINDS = ("saliency", "loss", "consistency", "evaluate", "report", "trust", "scenarios", "segment")
 PACKAGES = ("torch", "captum", "numpy", "pandas", "opencv-python-headless", "matplotlib", "onnxruntime",
             "onnx", "jinja2", "click")
 
@@ -90,14 +89,60 @@ def read_manifest(folder: str | Path, kinds: tuple[str, ...] | None = None) -> d
 
 def result_kind(folder: str | Path) -> str | None:
     """The kind of the avo-xai result in ``folder``, or None when it is not one (no manifest, a
-    manifest that does not parse, or one that names no kind avo-xai writes). Never raises for
-    a bad folder: callers use it to decide whether a folder may be replaced."""
+    manifest that does not parse, or one avo-xai did not write: it names a kind and the avo-xai
+    version). Never raises for a bad folder: callers use it to decide whether a folder may be
+    replaced."""
     try:
         manifest = json.loads((Path(folder) / MANIFEST).read_text())
     except (OSError, UnicodeDecodeError, ValueError, RecursionError):
         return None
-    kind = manifest.get("kind") if isinstance(manifest, dict) else None
-    return kind if kind in RESULT_KINDS else None
+    if not isinstance(manifest, dict) or not isinstance(manifest.get("versions"), dict):
+        return None
+    kind = manifest.get("kind")
+    return kind if isinstance(kind, str) and kind and "avo-xai" in manifest["versions"] else None
+
+
+# -- result kinds ----------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class ResultKind:
+    """What an analysis writes and how its folder reads, declared once beside the analysis.
+
+    ``sections(folder, layout)`` builds the report sections and ``figures(folder)`` the
+    (name, matplotlib figure) pairs of a :class:`~avo_xai.report.folder.ResultFolder`, from its
+    files alone, so that the analysis's own report, ``avo-xai report --from`` and the PNG sheets
+    show the same; ``tables`` names the CSV files the report reads with their required and
+    numeric columns (a damaged table is one line naming it); ``title`` the page title of its
+    own report; ``figure_files``: the figures are also files of the folder (at ``figure_dpi``)."""
+
+    name: str
+    sections: Callable
+    figures: Callable | None = None
+    tables: Mapping[str, tuple[tuple[str, ...], tuple[str, ...]]] = field(default_factory=dict)
+    title: Callable[[dict], str] | None = None
+    figure_dpi: int = 150
+    figure_files: bool = True  # the writer saves the figures as PNG files beside the report
+
+
+_KINDS: dict[str, ResultKind] = {}
+
+
+def register_kind(kind: ResultKind) -> ResultKind:
+    """Add (or replace, by name) a result kind; returns it, so an analysis keeps it as a constant."""
+    _KINDS[kind.name] = kind
+    return kind
+
+
+def registered_kinds() -> dict[str, ResultKind]:
+    return dict(_KINDS)
+
+
+def kind_named(name: str, folder: str | Path = "") -> ResultKind:
+    """The registered kind ``name``, else a one-line :class:`ResultError`."""
+    if name not in _KINDS:
+        known = ", ".join(sorted(_KINDS)) or "none registered (import avo_xai.analyses)"
+        where = f"{folder} holds a {name!r} result, " if folder else f"{name!r} is "
+        raise ResultError(f"{where}not a kind a report is made of (kinds: {known})")
+    return _KINDS[name]
 
 
 def checkpoint_record(ckpt) -> dict:

@@ -21,7 +21,8 @@ import numpy as np
 import torch
 
 from avo_xai.models import CONFIGS, VONet
-from avo_xai.models.onnx_export import export_step, onnx_session
+from avo_xai.models.onnx_cache import onnx_session
+from avo_xai.models.vonet.onnx import export_step
 from avo_xai.results import machine_info
 
 

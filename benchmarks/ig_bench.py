@@ -6,7 +6,7 @@ float64 IG and against the fp32 compute bound, measured side by side in one run.
 
 - naive: captum IntegratedGradients on the model as it comes (weights requiring grad,
   internal_batch_size=1, fp32 eager, contiguous layout);
-- engine: avo_xai.attribution.SequenceIG (a frozen copy with BatchNorm folded, channels_last, the
+- engine: avo_xai.attribution.SequenceExplainer (a frozen copy with BatchNorm folded, channels_last, the
   path integrated after the affine first convolution, LSTM cells, a few steps a batch);
 - matched: naive's layout and order of operations (contiguous, BatchNorm unfused, path in input
   space), only frozen and batched: how close float32 gets when nothing but the batching changes;
@@ -49,7 +49,7 @@ import torch
 REPO = Path(__file__).resolve().parents[1]
 KITTI_MINI = REPO / "tests" / "data" / "kitti_mini"
 RULES = ("riemann_left", "riemann_right", "riemann_middle", "riemann_trapezoid", "gausslegendre")
-ENGINE_RULE = "gausslegendre"  # SequenceIG always integrates with it
+ENGINE_RULE = "gausslegendre"  # SequenceExplainer always integrates with it
 AGREEMENT_MAX = 1.5e-3  # engine vs float64 IG of the same steps and rule, relative L2
 AGREEMENT_RATIO = 1.5  # ... and at most this times naive float32 captum's distance to it
 REFERENCE_FACTOR = 8  # the converged reference: float64 Gauss-Legendre at this many times --steps
@@ -77,7 +77,7 @@ def build(config: str, arch: str, size, device: str):
     """A VONet of ``config`` with random weights (seed 0), BatchNorm statistics of random input and
     attention switched on, and a checkpoint record of it."""
     from avo_xai.models import CONFIGS, VONet
-    from avo_xai.models.checkpoint import Checkpoint
+    from avo_xai.models.vonet.checkpoint import Checkpoint
 
     torch.manual_seed(0)
     model = VONet(arch, CONFIGS[config].with_input_size(size))
@@ -157,7 +157,7 @@ def make_problem(args) -> Problem:
                        notes={"frames": "built-in 07, 100-101" if seq is not None else "noise", "state": "zero"})
     from avo_xai.data.kitti import KittiOdometry
     from avo_xai.inference.recurrent import run_context
-    from avo_xai.models import zoo
+    from avo_xai.models.vonet import zoo
 
     path = zoo.resolve(args.model)
 
@@ -181,7 +181,7 @@ def make_problem(args) -> Problem:
                           f"has {len(seq)}; lower --frames")
     stack = FrameStack.load(seq, range(args.frame + 1), size, progress=False)
     state = tuple(s.to(args.device) for s in run_context(model, stack).state_before(args.frame))
-    pair = stack.pairs(args.frame, args.frame + 1).to(args.device)
+    pair = stack.model_pairs(model, args.frame, args.frame + 1).to(args.device)
 
     def stack_for(n):
         return FrameStack.load(seq, range(n), size, progress=False)
@@ -232,12 +232,12 @@ def method_runner(method: str, model, ckpt, prev, cur, state, steps: int):
             p.requires_grad_(False)
         return lambda: torch.cat(naive_attribution(model, prev, cur, state, make_target("tz"), torch.full_like(prev, -0.5),
                                                    torch.full_like(cur, -0.5), steps, internal_batch=5)[0], 1)
-    from avo_xai.attribution.engine import IGSettings, SequenceIG
+    from avo_xai.attribution.engine import AttributionSettings, SequenceExplainer
 
-    eng = SequenceIG(model, ckpt, IGSettings(target="tz", baseline="black", steps=steps))
+    eng = SequenceExplainer(model, ckpt, AttributionSettings(target="tz", baseline="black", steps=steps))
 
     def run_engine():
-        fa = eng.attribute_frame(prev, cur, state, 1)
+        fa = eng.attribute_frame(prev + 0.5, cur + 0.5, state, 1)  # the engine takes images in [0, 1]
         return torch.cat([torch.from_numpy(fa.prev), torch.from_numpy(fa.cur)])[None]
     run_engine.engine = eng
     return run_engine
@@ -396,10 +396,10 @@ def peak_memory(args, method: str, folder: Path) -> float:
 
 def linearity(args, problem: Problem) -> dict:
     """Engine time for N and 2N frames of a sequence, context pass included."""
-    from avo_xai.attribution.engine import IGSettings, SequenceIG
+    from avo_xai.attribution.engine import AttributionSettings, SequenceExplainer
 
     model, ckpt = problem.make_model()
-    eng = SequenceIG(model, ckpt, IGSettings(target="tz", steps=args.steps))
+    eng = SequenceExplainer(model, ckpt, AttributionSettings(target="tz", steps=args.steps))
     stack = problem.stack_for(2 * args.frames + 2)
     eng.explain(stack, range(1, 2), progress=False)  # warm-up
     out = {args.frames: float("inf"), 2 * args.frames: float("inf")}

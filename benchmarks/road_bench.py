@@ -35,16 +35,9 @@ from scipy.sparse.linalg import splu
 from avo_xai.data.kitti import KittiOdometry
 from avo_xai.inference.frames import FrameStack
 from avo_xai.results import machine_info
-from avo_xai.trust.faithfulness import (
-    PatchGrid,
-    _blas_controller,
-    _impute,
-    _removed,
-    _RoadFills,
-    _unanchored,
-    noisy_linear_imputation,
-    patch_order,
-)
+from avo_xai.trust.curves import PatchGrid, _removed, patch_order
+from avo_xai.trust.road import RoadFills as _RoadFills
+from avo_xai.trust.road import _blas_controller, _impute, _unanchored, noisy_linear_imputation
 
 REPO = Path(__file__).resolve().parents[1]
 KITTI_MINI = REPO / "tests" / "data" / "kitti_mini"

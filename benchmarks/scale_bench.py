@@ -34,18 +34,18 @@ def throughput(frames: int, steps: int, shard_frames: int) -> list[dict]:
     import torch
 
     from avo_xai.analyses.saliency import run_saliency
-    from avo_xai.attribution.engine import IGSettings
+    from avo_xai.attribution.engine import AttributionSettings
     from avo_xai.cluster import RayRunner, SerialRunner
     from avo_xai.data.builtin import ensure_builtin
     from avo_xai.data.kitti import KittiOdometry
-    from avo_xai.models.loading import load_model
+    from avo_xai.models.registry import load_model
 
     torch.set_num_threads(1)
     root = ensure_builtin(["07"], progress=False)
     seq = KittiOdometry(root).sequence("07")
     model, ckpt = load_model("avo", "cpu")
     models = {"avo": (model, ckpt)}
-    settings = IGSettings(steps=steps, warn_above=float("inf"))
+    settings = AttributionSettings(steps=steps, warn_above=float("inf"))
     rng = range(1, frames + 1)
     rows = []
     for label, make in (("serial", SerialRunner), ("ray, 1 worker", lambda: RayRunner(workers=1)),

@@ -42,7 +42,7 @@ def kitti_mini(real_data: Path) -> Path:
 def tiny_checkpoints(tmp_path_factory) -> dict[str, Path]:
     """Untrained tiny AVO and DeepVO checkpoints (attention switched on) for fast pipeline tests."""
     from avo_xai.models import CONFIGS, VONet
-    from avo_xai.models.checkpoint import save_checkpoint
+    from avo_xai.models.vonet.checkpoint import save_checkpoint
 
     out = {}
     folder = tmp_path_factory.mktemp("ckpt")
@@ -74,14 +74,14 @@ def tiny_checkpoints(tmp_path_factory) -> dict[str, Path]:
 @pytest.fixture
 def computed(monkeypatch):
     """The frames whose attribution was computed (not taken from the cache), in call order."""
-    from avo_xai.attribution.engine import SequenceIG
+    from avo_xai.attribution.engine import SequenceExplainer
 
     calls: list[int] = []
-    original = SequenceIG.attribute_frame
+    original = SequenceExplainer.attribute_frame
 
     def spy(self, prev, cur, state, frame, *args, **kwargs):
         calls.append(frame)
         return original(self, prev, cur, state, frame, *args, **kwargs)
 
-    monkeypatch.setattr(SequenceIG, "attribute_frame", spy)
+    monkeypatch.setattr(SequenceExplainer, "attribute_frame", spy)
     return calls

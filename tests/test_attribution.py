@@ -13,13 +13,13 @@ from captum.attr import IntegratedGradients
 from avo_xai.attribution.baselines import make_baseline
 from avo_xai.attribution.cache import AttributionCache
 from avo_xai.inference.recurrent import run_context as compute_context
-from avo_xai.attribution.engine import IGSettings, SequenceIG
+from avo_xai.attribution.engine import AttributionSettings, SequenceExplainer
 from avo_xai.attribution.result import AttributionResult, FrameAttribution
 from avo_xai.attribution.targets import make_target
 from avo_xai.data.kitti import KittiOdometry
 from avo_xai.errors import AvoXaiError
 from avo_xai.inference.frames import FrameStack
-from avo_xai.models.checkpoint import load_checkpoint
+from avo_xai.models.vonet.checkpoint import load_checkpoint
 
 
 @pytest.fixture(scope="module")
@@ -28,9 +28,9 @@ def mini_stack(kitti_mini):
     return FrameStack.load(seq, range(12), (32, 104), progress=False)
 
 
-def _engine(path, **kw) -> SequenceIG:
+def _engine(path, **kw) -> SequenceExplainer:
     ckpt = load_checkpoint(path)
-    return SequenceIG(ckpt.build_model(), ckpt, IGSettings(**kw), name=ckpt.arch)
+    return SequenceExplainer(ckpt.build_model(), ckpt, AttributionSettings(**kw), name=ckpt.arch)
 
 
 def test_completeness_shrinks_with_steps_and_is_small_at_enough_steps(tiny_checkpoints, mini_stack):
@@ -40,9 +40,8 @@ def test_completeness_shrinks_with_steps_and_is_small_at_enough_steps(tiny_check
     def completeness(steps):
         out = []
         for t in (2, 4, 6, 8):
-            pair = mini_stack.pairs(t, t + 1)
-            fa = engine.attribute_frame(pair[:, :3].contiguous(), pair[:, 3:].contiguous(), ctx.state_before(t),
-                                        t, steps=steps)
+            images = mini_stack.images(t - 1, t + 1)
+            fa = engine.attribute_frame(images[0:1], images[1:2], ctx.state_before(t), t, steps=steps)
             # completeness is what it says: sum of attributions against F(x) - F(baseline)
             total = float(fa.prev.sum(dtype=np.float64) + fa.cur.sum(dtype=np.float64))
             assert abs(total - (fa.f_input - fa.f_baseline)) == pytest.approx(abs(fa.delta), rel=1e-2, abs=1e-6)
@@ -56,8 +55,8 @@ def test_completeness_shrinks_with_steps_and_is_small_at_enough_steps(tiny_check
 def test_tolerance_raises_steps_until_met(tiny_checkpoints, mini_stack):
     engine = _engine(tiny_checkpoints["avo"], target="trans_norm", steps=4, tolerance=0.002, max_steps=512)
     ctx = compute_context(engine.model, mini_stack)
-    pair = mini_stack.pairs(3, 4)
-    fa = engine.attribute_frame(pair[:, :3].contiguous(), pair[:, 3:].contiguous(), ctx.state_before(3), 3)
+    images = mini_stack.images(2, 4)
+    fa = engine.attribute_frame(images[0:1], images[1:2], ctx.state_before(3), 3)
     assert fa.steps > 4 and (fa.completeness <= 0.002 or fa.steps == 512)
 
 
@@ -70,18 +69,18 @@ def test_context_equals_running_the_prefix_by_hand(tiny_checkpoints, mini_stack)
     state = None
     with torch.no_grad():
         for k in range(1, t):
-            _, state = model.step(mini_stack.pairs(k, k + 1), state)
-        xi_t, _ = model.step(mini_stack.pairs(t, t + 1), state)
+            _, state = model.step(mini_stack.model_pairs(model, k, k + 1), state)
+        xi_t, _ = model.step(mini_stack.model_pairs(model, t, t + 1), state)
     result = engine.explain(mini_stack, range(t, t + 1), progress=False)
     fa = result.frames[0]
     assert fa.f_input == pytest.approx(float(xi_t[0, 4]), abs=1e-6)
 
-    def f(p, c, h, cc):
-        xi, _ = model.step(torch.cat([p, c], 1), (h, cc))
+    def f(p, c, h, cc):  # images in [0, 1], as the engine attributes them
+        xi, _ = model.step(torch.cat([p - 0.5, c - 0.5], 1), (h, cc))
         return xi[:, 4]
 
-    pair = mini_stack.pairs(t, t + 1)
-    prev, cur = pair[:, :3].contiguous(), pair[:, 3:].contiguous()
+    images = mini_stack.images(t - 1, t + 1)
+    prev, cur = images[0:1], images[1:2]
     (a_prev, a_cur) = IntegratedGradients(f).attribute(
         (prev, cur), baselines=(make_baseline("mean", prev), make_baseline("mean", cur)),
         additional_forward_args=state, n_steps=16)
@@ -110,8 +109,7 @@ def test_state_reaches_the_lstm_batch_first_and_intact(tiny_checkpoints, mini_st
         for b in range(h.shape[0]):  # every expanded example carries the frame's own state
             assert torch.equal(h[b], h_ref[0]) and torch.equal(c[b], c_ref[0])
     # the nn.LSTM layout (layers, B, hidden) handed to captum is refused, not silently mixed up
-    pair = mini_stack.pairs(4, 5)
-    z = engine.step.stem_output(pair)
+    z = engine.step.stem_output(mini_stack.model_pairs(engine.model, 4, 5))
     with pytest.raises(AvoXaiError, match="batch-first"):
         engine._ig.attribute(z, additional_forward_args=(h_ref.transpose(0, 1), c_ref.transpose(0, 1), None),
                              n_steps=4)
@@ -145,7 +143,7 @@ def test_frozen_step_equals_the_model_step(tiny_checkpoints, mini_stack):
     the same function as the model's own step, and its stem gradient pull-back is the transpose."""
     engine = _engine(tiny_checkpoints["avo"], target="tz", steps=4)
     ctx = compute_context(engine.model, mini_stack)
-    pairs = mini_stack.pairs(3, 6)
+    pairs = mini_stack.model_pairs(engine.model, 3, 6)
     h, c = ctx.h[2:5], ctx.c[2:5]  # the states before frames 3, 4, 5
     with torch.no_grad():
         xi_model, _ = engine.model.step(pairs, (h, c))
@@ -168,13 +166,13 @@ def test_targets_and_baselines():
     assert float(make_target("loss", np.eye(6))(xi, T)) == pytest.approx(0.0, abs=1e-6)
     with pytest.raises(AvoXaiError, match="unknown target"):
         make_target("everything")
-    frame = torch.rand(1, 3, 20, 30) - 0.5
-    assert torch.all(make_baseline("black", frame) == -0.5)
+    frame = torch.rand(1, 3, 20, 30)  # baselines are images in [0, 1], like the inputs
+    assert torch.all(make_baseline("black", frame) == 0.0)
     assert torch.allclose(make_baseline("mean", frame).mean((2, 3)), frame.mean((2, 3)))
     blurred = make_baseline("blur", frame)
     assert blurred.std() < frame.std() and blurred.shape == frame.shape
     n1, n2 = make_baseline("noise", frame, seed=3), make_baseline("noise", frame, seed=3)
-    assert torch.equal(n1, n2) and n1.min() >= -0.5 and n1.max() <= 0.5
+    assert torch.equal(n1, n2) and n1.min() >= 0.0 and n1.max() <= 1.0
 
 
 def test_one_colour_scale_across_frames_and_models():
@@ -186,7 +184,7 @@ def test_one_colour_scale_across_frames_and_models():
                                    1.0, 0.0, 0.0, 8) for t in (1, 2, 3)]
         return AttributionResult(name, "avo", "", "07", "tz", "black", 8, (4, 5), frames)
 
-    run = SaliencyRun(sequence=None, frames=range(1, 4), settings=IGSettings(),
+    run = SaliencyRun(sequence=None, frames=range(1, 4), settings=AttributionSettings(),
                       results={"a": result("a", 1.0), "b": result("b", 10.0)}, checkpoints={})
     all_values = np.concatenate([r.saliency_stack().ravel() for r in run.results.values()])
     assert run.clip() == pytest.approx(np.percentile(all_values, 99.0))

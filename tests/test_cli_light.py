@@ -40,10 +40,10 @@ def test_the_cli_choices_are_the_registries():
 def test_the_zoo_cards_describe_the_shipped_weights():
     """weights/cards.json is what `avo-xai zoo` lists: it must be the weights' own record."""
     from avo_xai.cli.zoo_cmd import _cards
-    from avo_xai.models import zoo
+    from avo_xai.models.vonet import zoo
 
     cards = _cards()
-    assert cards is not None, "weights/cards.json is missing or stale: run avo_xai.models.zoo.write_cards()"
+    assert cards is not None, "weights/cards.json is missing or stale: run avo_xai.models.vonet.zoo.write_cards()"
     fresh = {r["name"]: r for r in zoo.entries()}
     for card in cards:
         for key in ("arch", "config", "sha256", "parameters", "metrics", "epochs", "training_data"):

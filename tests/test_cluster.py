@@ -19,16 +19,16 @@ import torch
 
 from avo_xai.analyses.saliency import run_saliency
 from avo_xai.attribution.cache import AttributionCache
-from avo_xai.attribution.engine import IGSettings
+from avo_xai.attribution.engine import AttributionSettings
 from avo_xai.attribution.result import AttributionResult, StoredFrames
 from avo_xai.attribution.shards import plan_context, plan_shards
 from avo_xai.data.kitti import KittiOdometry
 from avo_xai.inference.frames import FrameStack
 from avo_xai.inference.recurrent import run_context
-from avo_xai.models.checkpoint import load_checkpoint
+from avo_xai.models.vonet.checkpoint import load_checkpoint
 from avo_xai.viz.overlay import StreamingClip, shared_clip
 
-SETTINGS = IGSettings(steps=4, warn_above=float("inf"))  # untrained models: no completeness warnings
+SETTINGS = AttributionSettings(steps=4, warn_above=float("inf"))  # untrained models: no completeness warnings
 
 
 def _models(tiny_checkpoints, archs=("avo", "deepvo")):
@@ -97,6 +97,7 @@ def test_streaming_clip_is_the_percentile_of_all_maps():
         StreamingClip(10).value()
 
 
+@pytest.mark.slow
 @pytest.mark.xdist_group("ray")
 def test_distributed_run_equals_serial(kitti_mini, tiny_checkpoints, tmp_path):
     """Two Ray workers, shards of three frames over two models: the same maps, values and
@@ -292,7 +293,7 @@ def test_shards_with_a_motion_baseline_equal_one_pass(kitti_mini, tiny_checkpoin
     torch.set_num_threads(1)
     model, ckpt = _models(tiny_checkpoints, ("avo",))["avo"]
     seq = KittiOdometry(kitti_mini).sequence("06")
-    settings = IGSettings(steps=4, baseline="frame-3", warn_above=float("inf"))
+    settings = AttributionSettings(steps=4, baseline="frame-3", warn_above=float("inf"))
     frames = range(4, 14)
     sharded = run_saliency({"avo": (model, ckpt)}, seq, frames, settings, progress=False, runner=SerialRunner(),
                            shard_frames=3).results["avo"]
@@ -346,7 +347,7 @@ def test_a_python_model_runs_on_ray_workers_as_in_this_process(kitti_mini, tmp_p
     which give the serial run's maps; --workers beyond the CPUs is bounded by them."""
     pytest.importorskip("ray")
     from avo_xai.cluster import RayRunner, SerialRunner
-    from avo_xai.models.loading import load_model
+    from avo_xai.models.registry import load_model
 
     path = tmp_path / "brightness_model.py"
     path.write_text(USER_MODEL)

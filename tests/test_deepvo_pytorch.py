@@ -166,7 +166,7 @@ def test_loaded_model_meets_the_protocol(saved):
     assert model.input_size == SIZE and not model.training and not model.train().training
     assert card.kind == "deepvo-pytorch" and card.input_size == SIZE and card.target_cov is None
     assert card.provenance["hidden"] == 16 and card.provenance["widths"] == list(SMALL["widths"])
-    from avo_xai.models.checkpoint import sha256_of
+    from avo_xai._fs import sha256_of
 
     assert card.sha256 == sha256_of(path)
     h, c, cum = model.initial_state(3, torch.zeros(1))

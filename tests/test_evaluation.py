@@ -12,9 +12,10 @@ import torch
 from avo_xai.cli.main import main
 from avo_xai.data.kitti import KittiOdometry
 from avo_xai.inference.frames import FrameStack
-from avo_xai.inference.runner import predict_sequence
-from avo_xai.models.checkpoint import load_checkpoint
-from avo_xai.models.onnx_export import export_step, onnx_session
+from avo_xai.inference.predict import predict_sequence
+from avo_xai.models.vonet.checkpoint import load_checkpoint
+from avo_xai.models.onnx_cache import onnx_session
+from avo_xai.models.vonet.onnx import export_step
 
 #: the issue's bar for the shipped small models on built-in 07 (they read 8.3 and 9.5 %; see the README)
 SHIPPED_T_REL_07 = 10.0
@@ -84,7 +85,7 @@ def test_export_and_zoo_cli(tiny_checkpoints, tmp_path, capsys):
 
 
 def test_shipped_weights_are_registered_and_learned_ego_motion():
-    from avo_xai.models import zoo
+    from avo_xai.models.vonet import zoo
 
     rows = {r["name"]: r for r in zoo.entries()}
     for name in ("avo", "deepvo"):
@@ -108,7 +109,7 @@ def test_shipped_weights_reach_their_recorded_metric_on_builtin_07():
     """Recompute, do not trust the stamp: both zoo models over all of built-in sequence 07."""
     from avo_xai.data.builtin import ensure_builtin
     from avo_xai.evaluation.evaluate import evaluate_models
-    from avo_xai.models import zoo
+    from avo_xai.models.vonet import zoo
 
     root = ensure_builtin(["07"], progress=False)
     models = {name: zoo.load(name) for name in ("avo", "deepvo")}
@@ -149,7 +150,7 @@ def test_mirrored_evaluation_drives_the_mirror_image_sequence(tiny_checkpoints, 
     seq_gt = KittiOdometry(kitti_mini).sequence("06").poses
     assert np.allclose(result.ground_truth["06-mirrored"], mirror_poses(seq_gt))
     stack = FrameStack.load(KittiOdometry(kitti_mini).sequence("06"), range(16), ckpt.input_size, progress=False)
-    assert torch.equal(stack.mirrored().pairs(1, 4), stack.pairs(1, 4).flip(-1))
+    assert torch.equal(stack.mirrored().model_pairs(model, 1, 4), stack.model_pairs(model, 1, 4).flip(-1))
     flipped = predict_sequence(model, stack.mirrored(), "torch", start_pose=mirror_poses(seq_gt)[0], progress=False)
     got = result.predictions[("d", "06-mirrored")]
     assert got.seq == "06-mirrored" and np.allclose(got.xi, flipped.xi, atol=1e-6)

@@ -12,16 +12,10 @@ import torch
 from scipy import ndimage
 
 from avo_xai.errors import AvoXaiError
-from avo_xai.trust.faithfulness import (
-    PatchGrid,
-    auc_frame,
-    evaluate_pairs,
-    faithfulness_of_frame,
-    infidelity,
-    noisy_linear_imputation,
-    pair_forward,
-    sensitivity,
-)
+from avo_xai.attribution.explained import ExplainedFunction
+from avo_xai.trust.curves import PatchGrid, auc_frame, evaluate_pairs, faithfulness_of_frame
+from avo_xai.trust.perturbation import infidelity, sensitivity
+from avo_xai.trust.road import noisy_linear_imputation
 
 matplotlib.use("Agg")
 
@@ -116,7 +110,7 @@ def test_plain_curves_end_at_f_input_and_f_baseline(arch, tiny_checkpoints, kitt
     from avo_xai.attribution.targets import TranslationNorm
     from avo_xai.data.kitti import KittiOdometry
     from avo_xai.inference.frames import FrameStack
-    from avo_xai.models.checkpoint import load_checkpoint
+    from avo_xai.models.vonet.checkpoint import load_checkpoint
 
     model = load_checkpoint(tiny_checkpoints[arch]).build_model()
     stack = FrameStack.load(KittiOdometry(kitti_mini).sequence("06"), range(0, 2), (32, 104), progress=False)
@@ -124,7 +118,7 @@ def test_plain_curves_end_at_f_input_and_f_baseline(arch, tiny_checkpoints, kitt
     prev, cur = img[0:1], img[1:2]
     blur = [torch.from_numpy(ndimage.gaussian_filter(t.numpy(), (0, 0, 4, 4))) for t in (prev, cur)]
     state = model.zero_state(1, prev)
-    forward = pair_forward(model, TranslationNorm(), state)
+    forward = ExplainedFunction(model, TranslationNorm(), state)
 
     def direct(p, c):  # the target computed without the module under test
         with torch.no_grad():

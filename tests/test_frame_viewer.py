@@ -1,5 +1,5 @@
-"""The report's frame viewer (python level): built from frames.json or, for older folders, from
-panels/; damaged frames.json is a one-line error; panels embedded or referenced by the budget;
+"""The report's frame viewer (python level): built from frames.json (a folder without one is
+incomplete); damaged frames.json is a one-line error; panels embedded or referenced by the budget;
 banners, frame links and the prediction section in the page. The browser side is in
 test_report_browser.py."""
 
@@ -154,24 +154,11 @@ def _no_embedding(monkeypatch) -> None:
     monkeypatch.setattr(frame_viewer, "EMBED_BUDGET", 0)
 
 
-def test_older_folder_without_frames_json_falls_back_to_panels(plain, tmp_path, monkeypatch):
-    _no_embedding(monkeypatch)
+def test_a_folder_without_frames_json_is_incomplete(plain, tmp_path):
     old = copy_result(plain, tmp_path / "old")
-    (old / "frames.json").unlink(missing_ok=True)  # as folders of earlier versions were written
-    shutil.rmtree(old / "panels-signed", ignore_errors=True)
-    (old / "prediction.csv").unlink(missing_ok=True)
-    m = json.loads((old / "manifest.json").read_text())
-    m.pop("banners", None)
-    _write(old / "manifest.json", json.dumps(m))
-    idx = read_frame_index(old)
-    manifest = json.loads((old / "manifest.json").read_text())
-    assert idx.frames == tuple(FRAMES) and idx.models == tuple(manifest["models"])
-    assert list(idx.maps) == [manifest["parameters"]["map"]] == [idx.default_map]
-    page = render_page("old", sections(old))
-    assert 'class="frame-viewer"' in page and 'class="fv-map"' not in page  # one map: no toggle
-    assert 'class="banner"' not in page and "Prediction" not in page  # neither banners nor prediction.csv
-    (old / "panels" / "000005.png").unlink()  # a gap in the frames is no damage without frames.json
-    assert read_frame_index(old).frames == (3, 4, 6, 7)
+    (old / "frames.json").unlink()
+    with pytest.raises(ResultError, match="frames.json is missing"):
+        read_frame_index(old)
 
 
 @pytest.mark.parametrize("content, message", [

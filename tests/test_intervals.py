@@ -8,8 +8,8 @@ import pandas as pd
 import pytest
 from scipy.signal import lfilter
 
-from avo_xai.analyses import intervals as iv
-from avo_xai.analyses.intervals import (
+from avo_xai.stats import bootstrap as iv
+from avo_xai.stats.bootstrap import (
     FrameStatistic,
     Interval,
     auc_differences,

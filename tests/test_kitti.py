@@ -14,7 +14,7 @@ from avo_xai.data.frames import (
     load_label_image,
     load_rgb,
     parse_frame_range,
-    to_model_input,
+    to_image,
 )
 from avo_xai.data.kitti import (
     KITTI_ROOT_ENV,
@@ -156,43 +156,42 @@ def test_parse_frame_range_invalid_names_source_and_valid_range(text, words):
     assert "sequence 07" in str(err.value)
 
 
-def test_model_input_shape_range_and_pairs(seq06: KittiSequence):
-    x = seq06.load_input(3, (128, 416))
+def test_image_shape_range_and_pairs(seq06: KittiSequence):
+    x = seq06.load_image(3, (128, 416))
     assert x.shape == (3, 128, 416) and x.dtype == np.float32
-    assert x.min() >= -0.5 and x.max() <= 0.5 and x.max() - x.min() > 0.5  # real image contrast
-    pair = seq06.load_pair_input(4, (128, 416))
+    assert x.min() >= 0.0 and x.max() <= 1.0 and x.max() - x.min() > 0.5  # real image contrast
+    pair = seq06.load_pair(4, (128, 416))
     assert pair.shape == (6, 128, 416)
     np.testing.assert_array_equal(pair[:3], x)
-    np.testing.assert_array_equal(pair[3:], seq06.load_input(4, (128, 416)))
-    window = seq06.load_window_inputs(range(4, 7), (64, 208))
+    np.testing.assert_array_equal(pair[3:], seq06.load_image(4, (128, 416)))
+    window = seq06.load_window(range(4, 7), (64, 208))
     assert window.shape == (3, 6, 64, 208)
-    np.testing.assert_array_equal(window[1], seq06.load_pair_input(5, (64, 208)))
+    np.testing.assert_array_equal(window[1], seq06.load_pair(5, (64, 208)))
     # the resized calibration follows the resize (fx scales by the width ratio)
     assert seq06.calib_for_size((185, 613)).K(0)[0, 0] == pytest.approx(FX_06 / 2)
 
 
-def test_to_model_input_values_and_channel_order():
+def test_to_image_values_and_channel_order():
     rgb = np.zeros((4, 6, 3), np.uint8)
     rgb[..., 0] = 255  # pure red
-    x = to_model_input(rgb)
+    x = to_image(rgb)
     assert x.shape == (3, 4, 6)
-    np.testing.assert_allclose(x[0], 0.5)
-    np.testing.assert_allclose(x[1:], -0.5)
-    np.testing.assert_allclose(to_model_input(np.full((2, 2, 3), 51, np.uint8)), 0.2 - 0.5,
-                               rtol=1e-6)
+    np.testing.assert_allclose(x[0], 1.0)
+    np.testing.assert_allclose(x[1:], 0.0)
+    np.testing.assert_allclose(to_image(np.full((2, 2, 3), 51, np.uint8)), 0.2, rtol=1e-6)
 
 
-def test_to_model_input_area_when_shrinking_linear_when_enlarging():
+def test_to_image_area_when_shrinking_linear_when_enlarging():
     # columns 255, 0, 0, 0 repeated: area averaging over 4 columns gives 63.75 everywhere,
     # whereas bilinear sampling would land between two black columns and give 0.
     stripes = np.zeros((8, 16, 3), np.uint8)
     stripes[:, ::4] = 255
-    small = to_model_input(stripes, (2, 4))
-    np.testing.assert_allclose(small, 63.75 / 255 - 0.5, atol=1e-6)
+    small = to_image(stripes, (2, 4))
+    np.testing.assert_allclose(small, 63.75 / 255, atol=1e-6)
     # enlarging [0, 255] to 4 columns by linear interpolation: 0, 63.75, 191.25, 255
     ramp = np.zeros((1, 2, 3), np.uint8)
     ramp[:, 1] = 255
-    big = (to_model_input(ramp, (1, 4))[0, 0] + 0.5) * 255
+    big = to_image(ramp, (1, 4))[0, 0] * 255
     np.testing.assert_allclose(big, [0, 63.75, 191.25, 255], atol=0.6)
 
 
@@ -291,9 +290,9 @@ def test_image_size_changing_within_a_sequence(tmp_path: Path):
     odd = root / "sequences/00/image_2/000002.png"
     cv2.imwrite(str(odd), np.zeros((7, 10, 3), np.uint8))
     seq = KittiOdometry(root).sequence("00")
-    seq.load_pair_input(1)
+    seq.load_pair(1)
     with pytest.raises(DataError, match=rf"{odd} is 10x7 pixels but frame 0 .* is 10x6"):
-        seq.load_pair_input(2)
+        seq.load_pair(2)
 
 
 def test_sequence_without_poses_loads_and_says_so(tmp_path: Path):
@@ -301,7 +300,7 @@ def test_sequence_without_poses_loads_and_says_so(tmp_path: Path):
     dataset = KittiOdometry(root)
     assert not dataset.has_poses(11)
     seq = dataset.sequence(11)
-    assert seq.load_pair_input(1, (4, 8)).shape == (6, 4, 8)  # inference still works
+    assert seq.load_pair(1, (4, 8)).shape == (6, 4, 8)  # inference still works
     assert not seq.has_ground_truth and seq.poses is None
     assert seq.ground_truth_note.startswith("sequence 11 has no ground truth (no poses/11.txt")
     assert "metrics and loss need poses" in seq.ground_truth_note

@@ -3,7 +3,6 @@ state together, the shares of models that ignore one or the other, and the resul
 
 from __future__ import annotations
 
-import functools
 
 import matplotlib
 import numpy as np
@@ -13,13 +12,14 @@ import torch
 
 matplotlib.use("Agg")
 
-from avo_xai.attribution.memory import MemoryAttribution, MemoryResult, black_baselines  # noqa: E402
+from avo_xai.attribution.baselines import PairBaseline  # noqa: E402
+from avo_xai.attribution.memory import MemoryAttribution, MemoryResult  # noqa: E402
 from avo_xai.attribution.targets import TranslationNorm  # noqa: E402
 from avo_xai.data.kitti import KittiOdometry  # noqa: E402
 from avo_xai.errors import AvoXaiError, ResultError  # noqa: E402
 from avo_xai.inference.frames import FrameStack  # noqa: E402
 from avo_xai.inference.recurrent import run_context  # noqa: E402
-from avo_xai.models.checkpoint import load_checkpoint  # noqa: E402
+from avo_xai.models.vonet.checkpoint import load_checkpoint  # noqa: E402
 from avo_xai.models.protocol import ContextSpec, ModelCard, as_vo_model  # noqa: E402
 from avo_xai.viz.memory_plot import memory_timeline  # noqa: E402
 
@@ -146,7 +146,7 @@ def test_the_memory_part_of_a_vonet_alone_is_exact_and_start_is_zero(tiny_checkp
         images = stack.images(t - 1, t + 1)
         return images[0:1], images[1:2]
 
-    res = {sb: MemoryAttribution(net, ckpt, steps=16, baselines=themselves, state_baseline=sb).explain(
+    res = {sb: MemoryAttribution(net, ckpt, steps=16, baseline=PairBaseline(themselves, "themselves"), state_baseline=sb).explain(
         stack, range(4, 6), progress=False) for sb in ("zero", "start")}
     for f in res["zero"].frames:
         assert np.abs(f.prev_map).sum() == 0.0 and np.abs(f.cur_map).sum() == 0.0
@@ -239,36 +239,38 @@ def test_start_and_zero_state_baselines_differ_as_they_should(stack):
 
 
 def test_image_baselines_come_from_a_callable_with_its_seed_and_name(stack):
+    """The memory attribution takes the engine's baselines: a per-image callable gets the seeds
+    the engine gives it (two a frame), and a named one names the result."""
     calls = []
 
-    def grey(level, stack, t, seed=0):
-        calls.append((t, seed))
-        h, w = stack.size
-        return torch.full((3, h, w), level), torch.full((1, 3, h, w), level)
+    def grey(image, seed):
+        calls.append(seed)
+        return torch.full_like(image, 0.5)
 
-    model, mem = _explainer(Toy(), steps=16, baselines=functools.partial(grey, 0.5), seed=7)
+    model, mem = _explainer(Toy(), steps=16, baseline=grey, seed=7)
     res = mem.explain(stack, range(2, 4), progress=False)
-    assert calls == [(2, 7), (3, 7)] and res.baseline == "custom"
+    assert calls == [7 * 1000003 + 4, 7 * 1000003 + 5, 7 * 1000003 + 6, 7 * 1000003 + 7] and res.baseline == "custom"
     ctx = run_context(model, stack)
     grey_img = torch.full((1, 3, *SIZE), 0.5)
     zeros = tuple(torch.zeros_like(x) for x in ctx.state_before(2))
     assert res.frame(2).f_baseline == pytest.approx(_direct_value(model, grey_img, grey_img, zeros), rel=1e-5)
     black = MemoryAttribution(model, _card(model), steps=16).explain(stack, range(2, 3), progress=False)
     assert black.baseline == "black" and black.frame(2).f_baseline != pytest.approx(res.frame(2).f_baseline)
-    named = functools.partial(lambda name, stack, t: black_baselines(stack, t), "blur")
-    assert MemoryAttribution(model, _card(model), baselines=named).baseline_label == "blur"
+    grey.name = "grey"
+    assert MemoryAttribution(model, _card(model), baseline=grey).baseline_label == "grey"
 
 
 def test_user_errors_are_avoxai_errors(stack):
     model = as_vo_model(Toy(), "toy")
     with pytest.raises(AvoXaiError, match="state baseline"):
         MemoryAttribution(model, _card(model), state_baseline="mean")
-    with pytest.raises(AvoXaiError, match="callable"):
-        MemoryAttribution(model, _card(model), baselines="black")
+    with pytest.raises(AvoXaiError, match="unknown baseline"):
+        MemoryAttribution(model, _card(model), baseline="grey").explain(stack, range(1, 2), progress=False)
     mem = MemoryAttribution(model, _card(model), steps=4)
     with pytest.raises(AvoXaiError, match="frame 0"):
         mem.explain(stack, range(0, 2), progress=False)
-    small = MemoryAttribution(model, _card(model), steps=4, baselines=lambda s, t: (torch.zeros(1, 3, 8, 8),) * 2)
+    small = MemoryAttribution(model, _card(model), steps=4,
+                              baseline=PairBaseline(lambda s, t: (torch.zeros(1, 3, 8, 8),) * 2))
     with pytest.raises(AvoXaiError, match="shape"):
         small.explain(stack, range(1, 2), progress=False)
     with pytest.raises(AvoXaiError, match="initial_state"):
@@ -285,12 +287,16 @@ def test_result_table_save_load_and_timeline(tmp_path, stack):
     _, mem = _explainer(Toy(start=0.2), steps=16)
     res = mem.explain(stack, range(2, 5), progress=False)
     table = res.table()
-    assert list(table.columns) == ["model", "frame", "f_input", "f_baseline", "f_memoryless", "pair_sum",
-                                   "memory_sum", "pair_share", "memory_share", "completeness"]
+    assert list(table.columns) == ["model", "frame", "f_input", "f_baseline", "f_memoryless", "f_pairless",
+                                   "pair_sum", "memory_sum", "pair_share", "memory_share", "pair_effect_share",
+                                   "memory_effect_share", "completeness"]
     assert table["frame"].tolist() == [2, 3, 4]
     gap = table["f_input"] - table["f_baseline"]
     assert np.allclose(table["pair_share"], table["pair_sum"] / gap)
     assert np.allclose(table["memory_share"], table["memory_sum"] / gap)
+    # by intervention: the pair alone replaced (state held), the state alone replaced (pair held)
+    assert np.allclose(table["pair_effect_share"], (table["f_input"] - table["f_pairless"]) / gap)
+    assert np.allclose(table["memory_effect_share"], (table["f_input"] - table["f_memoryless"]) / gap)
     back = MemoryResult.load(res.save(tmp_path / "mem"))
     assert back.table().equals(table) and back.meta() == res.meta()
     assert back.frames[0].memory_parts == res.frames[0].memory_parts and back.frames[0].prev_map is None

@@ -9,13 +9,13 @@ import torch
 
 from avo_xai.attribution.baselines import FrameBaseline, baseline_images, parse_baseline
 from avo_xai.attribution.cache import AttributionCache
-from avo_xai.attribution.engine import IGSettings, SequenceExplainer
-from avo_xai.attribution.methods import METHODS, OcclusionMethod
+from avo_xai.attribution.engine import AttributionSettings, SequenceExplainer
+from avo_xai.attribution.methods import GradientShapMethod, METHODS, OcclusionMethod
 from avo_xai.data.kitti import KittiOdometry
 from avo_xai.errors import AvoXaiError
 from avo_xai.inference.frames import FrameStack
 from avo_xai.inference.recurrent import run_context
-from avo_xai.models.checkpoint import load_checkpoint
+from avo_xai.models.vonet.checkpoint import load_checkpoint
 from avo_xai.models.protocol import ModelCard, as_vo_model
 from avo_xai.viz.overlay import signed_overlay
 
@@ -62,8 +62,10 @@ def _labels(frame, size):
                                     "occlusion", "feature_ablation"])
 def test_a_model_of_one_region_gets_attribution_there_only(stack, method):
     model = as_vo_model(RegionModel())
-    engine = SequenceExplainer(model, _card(model), IGSettings(target="tz", baseline="black", steps=16),
-                               method=method, labels=_labels if method == "feature_ablation" else None)
+    # GradientShap's completeness holds in expectation: enough samples that one run shows it
+    chosen = GradientShapMethod(samples=128) if method == "gradient_shap" else method
+    engine = SequenceExplainer(model, _card(model), AttributionSettings(target="tz", baseline="black", steps=16),
+                               method=chosen, labels=_labels if method == "feature_ablation" else None)
     result = engine.explain(stack, range(3, 5), progress=False)
     assert result.method == method
     for fa in result.frames:
@@ -85,7 +87,7 @@ def test_a_model_of_one_region_gets_attribution_there_only(stack, method):
 
 def test_feature_ablation_mass_is_the_ablation_effect_of_the_class(stack):
     model = as_vo_model(RegionModel())
-    engine = SequenceExplainer(model, _card(model), IGSettings(target="tz", baseline="black"),
+    engine = SequenceExplainer(model, _card(model), AttributionSettings(target="tz", baseline="black"),
                                method="feature_ablation", labels=_labels)
     fa = engine.explain(stack, range(3, 4), progress=False).frames[0]
     mass = fa.prev.sum() + fa.cur.sum()
@@ -102,11 +104,11 @@ def test_every_method_runs_on_the_project_models(tiny_checkpoints, stack, arch):
     for name in METHODS:
         if name == "attention" and arch == "deepvo":
             with pytest.raises(AvoXaiError, match="self-attention"):
-                SequenceExplainer(model, ckpt, IGSettings(steps=4), method=name).explain(st, range(2, 3), context=ctx,
+                SequenceExplainer(model, ckpt, AttributionSettings(steps=4), method=name).explain(st, range(2, 3), context=ctx,
                                                                                          progress=False)
             continue
         method = OcclusionMethod(window=8, stride=8) if name == "occlusion" else name
-        engine = SequenceExplainer(model, ckpt, IGSettings(steps=4), method=method,
+        engine = SequenceExplainer(model, ckpt, AttributionSettings(steps=4), method=method,
                                    labels=_labels if name == "feature_ablation" else None)
         fa = engine.explain(st, range(2, 3), context=ctx, progress=False).frames[0]
         assert fa.prev.shape == fa.cur.shape == (3, *ckpt.input_size)
@@ -122,14 +124,13 @@ def test_ig_through_the_generic_method_equals_the_fast_engine(tiny_checkpoints, 
     ckpt = load_checkpoint(tiny_checkpoints["deepvo"])
     model = ckpt.build_model()
     st = FrameStack.load(stack.sequence, range(6), tuple(ckpt.input_size), progress=False)
-    fast = SequenceExplainer(model, ckpt, IGSettings(steps=16)).explain(st, range(4, 5), progress=False).frames[0]
-    generic = SequenceExplainer(model, ckpt, IGSettings(steps=16), method="saliency")  # builds the generic step
+    fast = SequenceExplainer(model, ckpt, AttributionSettings(steps=16)).explain(st, range(4, 5), progress=False).frames[0]
+    generic = SequenceExplainer(model, ckpt, AttributionSettings(steps=16), method="saliency")
     ctx = run_context(model, st)
     prev, cur = st.images(3, 5)[0:1], st.images(3, 5)[1:2]
     state = ctx.state_before(4)
-    p = FrameProblem(forward=generic.generic.forward_for(state), prev=prev, cur=cur, base_prev=torch.zeros_like(prev),
-                     base_cur=torch.zeros_like(cur), args=generic.generic.args(state, None, None), frame=4, seed=0,
-                     model=model, steps=16)
+    p = FrameProblem(forward=generic.function(state), prev=prev, cur=cur, base_prev=torch.zeros_like(prev),
+                     base_cur=torch.zeros_like(cur), args=(), frame=4, seed=0, model=model, steps=16)
     a_prev, a_cur = IntegratedGradientsMethod()(p)
     both = np.concatenate([fast.prev, fast.cur])
     other = torch.cat([a_prev, a_cur], 1)[0].detach().numpy()
@@ -141,12 +142,12 @@ def test_the_cache_tells_methods_apart(tiny_checkpoints, stack, tmp_path):
     model = ckpt.build_model()
     st = FrameStack.load(stack.sequence, range(4), tuple(ckpt.input_size), progress=False)
     cache = AttributionCache(tmp_path)
-    ig = SequenceExplainer(model, ckpt, IGSettings(steps=8)).explain(st, range(2, 4), cache=cache, progress=False)
-    sal = SequenceExplainer(model, ckpt, IGSettings(steps=8), method="saliency").explain(st, range(2, 4), cache=cache,
+    ig = SequenceExplainer(model, ckpt, AttributionSettings(steps=8)).explain(st, range(2, 4), cache=cache, progress=False)
+    sal = SequenceExplainer(model, ckpt, AttributionSettings(steps=8), method="saliency").explain(st, range(2, 4), cache=cache,
                                                                                          progress=False)
     assert cache.hits == 0
     assert not np.allclose(ig.frames[0].cur, sal.frames[0].cur)
-    again = SequenceExplainer(model, ckpt, IGSettings(steps=8), method="saliency").explain(st, range(2, 4), cache=cache,
+    again = SequenceExplainer(model, ckpt, AttributionSettings(steps=8), method="saliency").explain(st, range(2, 4), cache=cache,
                                                                                            progress=False)
     assert cache.hits == 2 and np.allclose(again.frames[0].cur, sal.frames[0].cur, atol=1e-3 * np.abs(sal.frames[0].cur).max())
 
@@ -168,7 +169,7 @@ def test_static_baseline_explains_the_motion_of_the_pair(tiny_checkpoints, kitti
     model = ckpt.build_model()
     st = FrameStack.load(KittiOdometry(kitti_mini).sequence("06"), range(6), tuple(ckpt.input_size), progress=False)
     ctx = run_context(model, st)
-    engine = SequenceExplainer(model, ckpt, IGSettings(baseline="static", target="tz", steps=32))
+    engine = SequenceExplainer(model, ckpt, AttributionSettings(baseline="static", target="tz", steps=32))
     result = engine.explain(st, range(3, 5), context=ctx, progress=False)
     assert result.baseline == "static"
     for fa in result.frames:
@@ -186,19 +187,19 @@ def test_static_baseline_explains_the_motion_of_the_pair(tiny_checkpoints, kitti
     bp, bc = baseline_images("frame-2", st, 4)
     assert torch.equal(bp, st.images(2, 3)) and torch.equal(bc, st.images(2, 3))
     with pytest.raises(AvoXaiError, match="before the sequence start"):
-        SequenceExplainer(model, ckpt, IGSettings(baseline="frame-5", steps=4)).explain(st, range(2, 3), progress=False)
+        SequenceExplainer(model, ckpt, AttributionSettings(baseline="frame-5", steps=4)).explain(st, range(2, 3), progress=False)
 
 
 def test_tolerance_bounds_the_quadrature_error(tiny_checkpoints, kitti_mini):
     ckpt = load_checkpoint(tiny_checkpoints["avo"])
     model = ckpt.build_model()
     st = FrameStack.load(KittiOdometry(kitti_mini).sequence("06"), range(4), tuple(ckpt.input_size), progress=False)
-    result = SequenceExplainer(model, ckpt, IGSettings(steps=2, tolerance=5e-3, max_steps=256)).explain(
+    result = SequenceExplainer(model, ckpt, AttributionSettings(steps=2, tolerance=5e-3, max_steps=256)).explain(
         st, range(2, 4), progress=False)
     for fa in result.frames:
         assert fa.steps > 2 and np.isfinite(fa.quadrature_error)
         assert (fa.quadrature_error <= 5e-3 and fa.completeness <= 5e-3) or fa.steps == 256
-    plain = SequenceExplainer(model, ckpt, IGSettings(steps=8)).explain(st, range(2, 3), progress=False)
+    plain = SequenceExplainer(model, ckpt, AttributionSettings(steps=8)).explain(st, range(2, 3), progress=False)
     assert np.isnan(plain.frames[0].quadrature_error)
 
 

@@ -1,4 +1,4 @@
-"""Odometry metrics (SPEC section 6): KITTI segment metric, alignment, ATE, RPE, the CLI.
+"""Odometry metrics: KITTI segment metric, alignment, ATE, RPE, the CLI.
 
 Independent references: evo's published APE statistics (its result archives in the shared data),
 closed-form answers on constructed trajectories, and a plain-loop re-computation of the KITTI

@@ -8,10 +8,10 @@ import torch
 
 from avo_xai.errors import CheckpointError
 from avo_xai.models import CONFIGS, VONet
-from avo_xai.models.attention import SelfAttention
-from avo_xai.models.checkpoint import load_checkpoint, load_into, save_checkpoint
-from avo_xai.models.config import FLOWNETS_LAYERS
-from avo_xai.models.flownet import load_flownets_encoder
+from avo_xai.models.vonet.attention import SelfAttention
+from avo_xai.models.vonet.checkpoint import load_checkpoint, load_into, save_checkpoint
+from avo_xai.models.vonet.config import FLOWNETS_LAYERS
+from avo_xai.models.vonet.flownet import load_flownets_encoder
 
 TINY = CONFIGS["tiny"]
 
@@ -81,13 +81,13 @@ def test_step_forward_and_run_sequence_agree():
 
 
 def test_gray_input_replicated_gives_equal_channels():
-    from avo_xai.data.frames import to_model_input
+    from avo_xai.data.frames import to_image
 
     gray = np.random.default_rng(0).integers(0, 256, (40, 120, 3), dtype=np.uint8)
     gray[..., 1] = gray[..., 0]
     gray[..., 2] = gray[..., 0]
-    x = to_model_input(gray, (32, 104))
-    assert x.shape == (3, 32, 104) and np.allclose(x[0], x[1]) and -0.5 <= x.min() and x.max() <= 0.5
+    x = to_image(gray, (32, 104))
+    assert x.shape == (3, 32, 104) and np.allclose(x[0], x[1]) and 0.0 <= x.min() and x.max() <= 1.0
 
 
 def test_checkpoint_round_trip_and_wrong_architecture(tmp_path):

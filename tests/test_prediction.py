@@ -10,7 +10,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from avo_xai.analyses.prediction import (
+from avo_xai.evaluation.prediction import (
     out_of_distribution,
     panel_caption,
     predict_frames,
@@ -118,8 +118,8 @@ def test_context_rows_line_up_with_the_integrated_trajectory(tiny_checkpoints, k
     """xi_at(t) of the context is the pair (t-1, t): its speed is the step of the trajectory
     that evaluation integrates from the same model."""
     from avo_xai.inference.frames import FrameStack
-    from avo_xai.inference.runner import predict_sequence
-    from avo_xai.models.loading import load_model
+    from avo_xai.inference.predict import predict_sequence
+    from avo_xai.models.registry import load_model
 
     model, ckpt = load_model(str(tiny_checkpoints["avo"]), "cpu")
     seq = KittiOdometry(kitti_mini).sequence("06")

@@ -7,12 +7,12 @@ import pytest
 import torch
 
 from avo_xai.attribution.cache import AttributionCache
-from avo_xai.attribution.engine import IGSettings, SequenceIG
+from avo_xai.attribution.engine import AttributionSettings, SequenceExplainer
 from avo_xai.data.kitti import KittiOdometry
 from avo_xai.inference.frames import FrameStack
 from avo_xai.inference.recurrent import run_context
-from avo_xai.inference.runner import predict_sequence
-from avo_xai.models.checkpoint import load_checkpoint
+from avo_xai.inference.predict import predict_sequence
+from avo_xai.models.vonet.checkpoint import load_checkpoint
 from avo_xai.models.protocol import ContextSpec, ModelCard, ModuleAdapter, VOModel, as_vo_model
 
 
@@ -69,9 +69,9 @@ def test_generic_path_equals_the_frozen_path(tiny_checkpoints, seq06):
     ckpt = load_checkpoint(tiny_checkpoints["avo"])
     net = ckpt.build_model()
     stack = FrameStack.load(seq06, range(8), ckpt.input_size, progress=False)
-    settings = IGSettings(target="tz", baseline="blur", steps=16)
-    fast = SequenceIG(net, ckpt, settings).explain(stack, range(5, 8), progress=False)
-    generic_engine = SequenceIG(as_vo_model(Hidden(net)), ckpt, settings)
+    settings = AttributionSettings(target="tz", baseline="blur", steps=16)
+    fast = SequenceExplainer(net, ckpt, settings).explain(stack, range(5, 8), progress=False)
+    generic_engine = SequenceExplainer(as_vo_model(Hidden(net)), ckpt, settings)
     assert not generic_engine.fast
     generic = generic_engine.explain(stack, range(5, 8), progress=False)
     for a, b in zip(fast.frames, generic.frames):
@@ -97,7 +97,7 @@ def test_a_model_of_one_region_gets_all_attribution_there(seq06):
     model = as_vo_model(RegionModel())
     assert model.context.kind == "none"
     stack = FrameStack.load(seq06, range(6), model.input_size, progress=False)
-    res = SequenceIG(model, _card(model), IGSettings(target="trans_norm", baseline="black", steps=32)).explain(
+    res = SequenceExplainer(model, _card(model), AttributionSettings(target="trans_norm", baseline="black", steps=32)).explain(
         stack, range(2, 5), progress=False)
     ys, xs = RegionModel.box
     for fa in res.frames:
@@ -121,7 +121,7 @@ def test_window_context_restarts_the_state_every_window(tiny_checkpoints, seq06)
         state, previous = None, None
         for k in range(max(1, t - 2), t + 1):
             before, reference = state, previous
-            xi, state = net.step(stack.pairs(k, k + 1), state)
+            xi, state = net.step(stack.model_pairs(net, k, k + 1), state)
             previous = xi
         assert torch.allclose(ctx.xi_at(t), xi[0], atol=1e-6)
         if before is None:
@@ -130,7 +130,7 @@ def test_window_context_restarts_the_state_every_window(tiny_checkpoints, seq06)
             assert torch.allclose(ctx.state_before(t)[0], before[0], atol=1e-6)
             assert torch.allclose(ctx.reference_before(t), reference, atol=1e-6)
     # attribution explains the window's step: F(x) is the window's xi of the frame
-    res = SequenceIG(model, ckpt, IGSettings(target="tz", steps=8)).explain(stack, range(9, 11), progress=False)
+    res = SequenceExplainer(model, ckpt, AttributionSettings(target="tz", steps=8)).explain(stack, range(9, 11), progress=False)
     for f in res.frames:
         assert f.f_input == pytest.approx(float(ctx.xi_at(f.frame)[2]), rel=1e-5) and np.isfinite(f.cur).all()
 
@@ -144,13 +144,13 @@ def test_callable_target_and_baseline(tiny_checkpoints, seq06, tmp_path):
         return xi[:, 2]
 
     gray = torch.zeros(1, 3, *ckpt.input_size)  # mid-gray in the network's input space
-    named = SequenceIG(net, ckpt, IGSettings(target="tz", baseline="mean", steps=8)).explain(
+    named = SequenceExplainer(net, ckpt, AttributionSettings(target="tz", baseline="mean", steps=8)).explain(
         stack, range(3, 5), progress=False)
-    custom = SequenceIG(net, ckpt, IGSettings(target=forward_speed, baseline=gray, steps=8)).explain(
+    custom = SequenceExplainer(net, ckpt, AttributionSettings(target=forward_speed, baseline=gray, steps=8)).explain(
         stack, range(3, 5), progress=False)
     assert custom.target == "custom" and custom.baseline == "custom"
     cache = AttributionCache(tmp_path / "cache")  # unnamed callables are never cached
-    SequenceIG(net, ckpt, IGSettings(target=forward_speed, baseline=gray, steps=8)).explain(
+    SequenceExplainer(net, ckpt, AttributionSettings(target=forward_speed, baseline=gray, steps=8)).explain(
         stack, range(3, 5), cache=cache, progress=False)
     assert cache.hits == 0 and not any((tmp_path / "cache").rglob("*.npz"))
     for a, b in zip(named.frames, custom.frames):

@@ -12,14 +12,14 @@ import pytest
 
 from avo_xai.analyses.saliency import run_saliency
 from avo_xai.attribution.cache import AttributionCache
-from avo_xai.attribution.engine import IGSettings, SequenceIG
+from avo_xai.attribution.engine import AttributionSettings, SequenceExplainer
 from avo_xai.attribution.result import AttributionResult, FrameAttribution
 from avo_xai.data.kitti import KittiOdometry
 from avo_xai.inference.frames import FrameStack
-from avo_xai.models.checkpoint import load_checkpoint
+from avo_xai.models.vonet.checkpoint import load_checkpoint
 
 FRAMES = range(6, 9)  # the stack holds frames 0..8; everything stays within 1:12
-SETTINGS = IGSettings(steps=4, warn_above=float("inf"))  # untrained models: no completeness warnings
+SETTINGS = AttributionSettings(steps=4, warn_above=float("inf"))  # untrained models: no completeness warnings
 
 
 @pytest.fixture
@@ -118,14 +118,14 @@ def test_other_checkpoint_or_settings_miss(root, tiny_checkpoints, tmp_path, com
     ckpt = load_checkpoint(tiny_checkpoints["avo"])
     stack = FrameStack.load(seq, range(FRAMES.stop), ckpt.input_size, progress=False)
     computed.clear()
-    other = IGSettings(steps=5, warn_above=float("inf"))
-    SequenceIG(ckpt.build_model(), ckpt, other).explain(stack, FRAMES, cache=cache, progress=False)
+    other = AttributionSettings(steps=5, warn_above=float("inf"))
+    SequenceExplainer(ckpt.build_model(), ckpt, other).explain(stack, FRAMES, cache=cache, progress=False)
     assert computed == [6, 7, 8]
     ckpt.sha256 = None  # weights without a file hash cannot be told apart: never cached
     computed.clear()
     hits0 = cache.hits
     for _ in range(2):
-        SequenceIG(ckpt.build_model(), ckpt, SETTINGS).explain(stack, FRAMES, cache=cache, progress=False)
+        SequenceExplainer(ckpt.build_model(), ckpt, SETTINGS).explain(stack, FRAMES, cache=cache, progress=False)
     assert computed == [6, 7, 8] * 2 and cache.hits == hits0
 
 

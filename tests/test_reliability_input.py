@@ -27,7 +27,7 @@ from avo_xai.data.kitti import KittiOdometry
 from avo_xai.data.masks import MaskFolder, read_mask, same_aspect
 from avo_xai.data.poses import ROTATION_TOLERANCE, read_pose_file
 from avo_xai.errors import CheckpointError, DataError
-from avo_xai.models import zoo
+from avo_xai.models.vonet import zoo
 
 N_FRAMES = 13  # frames 0..12 of the kitti_mini fixture, the only ones these tests use
 H, W = 370, 1226  # kitti_mini's frame size
@@ -172,7 +172,7 @@ def test_gray_frame_in_a_colour_sequence_is_refused(kitti_mini: Path, real_data:
     seq = KittiOdometry(tmp_path).sequence("06")
     with pytest.raises(DataError, match=r"000002\.png is a gray image but frame 0 of sequence 06 is colour; "
                                         r"image_2 is KITTI's colour camera"):
-        seq.load_pair_input(2)
+        seq.load_pair(2)
     assert seq.is_colour
 
 

@@ -13,7 +13,7 @@ import pytest
 
 from avo_xai.data.kitti import KittiOdometry
 from avo_xai.data.labels import CITYSCAPES_LABELS
-from avo_xai.data.segmenter import HFSegmenter, cached_masks
+from avo_xai.models.segmenter import HFSegmenter, cached_masks
 
 from test_segment import _save_tiny_segformer
 

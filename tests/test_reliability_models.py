@@ -15,7 +15,7 @@ import torch
 from avo_xai.cli.main import main
 from avo_xai.errors import CheckpointError
 from avo_xai.models.contract import check_contract
-from avo_xai.models.loading import display_name, load_model
+from avo_xai.models.registry import display_name, load_model
 
 from helpers import one_error_line
 

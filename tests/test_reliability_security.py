@@ -19,8 +19,8 @@ import torch
 
 from avo_xai.attribution.result import AttributionResult, FrameAttribution
 from avo_xai.errors import AvoXaiError, CheckpointError, DataError, ResultError
-from avo_xai.models.checkpoint import load_checkpoint
-from avo_xai.models.config import CONFIGS
+from avo_xai.models.vonet.checkpoint import load_checkpoint
+from avo_xai.models.vonet.config import CONFIGS
 from avo_xai.training import trainer
 from avo_xai.training.trainer import TrainSettings, read_state, state_path, train
 
@@ -298,7 +298,7 @@ def test_a_malformed_checkpoint_field_gives_one_line(case, tiny_checkpoints, tmp
 
 
 def test_well_formed_checkpoints_still_load(tiny_checkpoints, tmp_path):
-    from avo_xai.models import zoo
+    from avo_xai.models.vonet import zoo
 
     for spec in ("avo", "deepvo"):
         ckpt = load_checkpoint(zoo.resolve(spec))

@@ -14,17 +14,17 @@ import pytest
 
 from avo_xai.analyses.saliency import run_saliency
 from avo_xai.attribution.cache import AttributionCache
-from avo_xai.attribution.engine import IGSettings
+from avo_xai.attribution.engine import AttributionSettings
 from avo_xai.attribution.result import FrameAttribution
 from avo_xai.cli.main import main
 from avo_xai.data.kitti import KittiOdometry
 from avo_xai.errors import AvoXaiError
-from avo_xai.models.checkpoint import load_checkpoint
+from avo_xai.models.vonet.checkpoint import load_checkpoint
 
 from helpers import one_error_line
 
 FRAMES = range(4, 7)
-SETTINGS = IGSettings(steps=4, warn_above=float("inf"))
+SETTINGS = AttributionSettings(steps=4, warn_above=float("inf"))
 
 
 def _run(*args) -> int:
@@ -198,7 +198,7 @@ def test_sequence_lists_are_checked_before_use(seq, words, kitti_mini, tiny_chec
 
 def test_ig_settings_refuse_nan_in_the_api_too():
     with pytest.raises(AvoXaiError, match="--tolerance nan"):
-        IGSettings(tolerance=float("nan"))
+        AttributionSettings(tolerance=float("nan"))
 
 
 # ----------------------------------------------------------------------------- sizes
@@ -246,7 +246,7 @@ def test_deepvo_pytorch_sizes_are_bounded(spec, words, tmp_path, kitti_mini, cap
 
 def test_a_deeply_nested_class_map_is_one_line(tmp_path):
     from avo_xai.data.labels import LabelSet
-    from avo_xai.data.segmenter import read_class_map
+    from avo_xai.models.segmenter import read_class_map
     from avo_xai.errors import DataError
 
     path = tmp_path / "deep.json"
@@ -259,7 +259,7 @@ def test_a_deeply_nested_class_map_is_one_line(tmp_path):
 
 @pytest.mark.parametrize("key", [4_000_000_000, 40_000_000_000, 10**18])
 def test_a_huge_class_index_of_a_segmenter_is_one_line(key):
-    from avo_xai.data.segmenter import cityscapes_lookup
+    from avo_xai.models.segmenter import cityscapes_lookup
     from avo_xai.errors import DataError
 
     with pytest.raises(DataError, match="beyond the 65536 classes"):

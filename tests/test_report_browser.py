@@ -16,7 +16,7 @@ from avo_xai.report.sections import sections
 
 from test_frame_viewer import FRAMES, add_viewer_files, copy_result, saliency_run
 
-pytestmark = pytest.mark.xdist_group("browser")
+pytestmark = [pytest.mark.xdist_group("browser"), pytest.mark.slow]
 
 CHROMIUM = Path("/usr/bin/chromium")
 ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",

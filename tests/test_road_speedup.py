@@ -9,15 +9,8 @@ import torch
 from scipy import ndimage, sparse
 from scipy.sparse.linalg import spsolve
 
-from avo_xai.trust.faithfulness import (
-    PatchGrid,
-    _cell_solver,
-    _harmonic_fill,
-    _unanchored,
-    faithfulness_of_frame,
-    noisy_linear_imputation,
-    patch_order,
-)
+from avo_xai.trust.curves import PatchGrid, faithfulness_of_frame, patch_order
+from avo_xai.trust.road import _cell_solver, _harmonic_fill, _unanchored, noisy_linear_imputation
 
 H, W = 96, 312  # the shipped models' input size
 

@@ -11,11 +11,12 @@ import pytest
 import torch
 from torch import nn
 
-from avo_xai.attribution.engine import IGSettings
+from avo_xai.attribution.engine import AttributionSettings
 from avo_xai.data.kitti import KittiOdometry
 from avo_xai.errors import AvoXaiError
 from avo_xai.inference.frames import FrameStack
-from avo_xai.models import CONFIGS, VONet, zoo
+from avo_xai.models import CONFIGS, VONet
+from avo_xai.models.vonet import zoo
 from avo_xai.trust.sanity import (
     cascade_stages,
     cascading_randomisation,
@@ -154,7 +155,7 @@ def test_reinitialising_every_layer_lowers_rank_correlation_below_head_only(zoo_
     model, ckpt, stack = zoo_stacks[name]
     stages = cascade_stages(model)
     two = [stages[0], ("all", [m for _, mods in stages for m in mods])]  # head only, then every layer
-    result = cascading_randomisation(model, ig_explainer(ckpt, stack, IG_FRAMES, IGSettings(steps=8)), stages=two)
+    result = cascading_randomisation(model, ig_explainer(ckpt, stack, IG_FRAMES, AttributionSettings(steps=8)), stages=two)
     s = result.summary().set_index("stage")
     assert s.loc["all", "spearman_mean"] < s.loc["head", "spearman_mean"]
     assert s.loc["head", "spearman_mean"] < 0.95  # re-initialising the head alone already changes the maps
@@ -163,7 +164,7 @@ def test_reinitialising_every_layer_lowers_rank_correlation_below_head_only(zoo_
 
 def test_model_blind_method_is_flagged(zoo_stacks):
     model, _, stack = zoo_stacks["deepvo"]
-    blind = cascading_randomisation(model, _edge_explain(stack.pairs(IG_FRAMES.start, IG_FRAMES.stop)))
+    blind = cascading_randomisation(model, _edge_explain(stack.model_pairs(model, IG_FRAMES.start, IG_FRAMES.stop)))
     assert blind.stages == [n for n, _ in cascade_stages(model)]
     assert len(blind.table) == len(blind.stages) * len(IG_FRAMES)
     assert blind.flagged()

@@ -16,7 +16,7 @@ from avo_xai.cli.main import main
 from avo_xai.data.kitti import KittiOdometry
 from avo_xai.data.labels import CITYSCAPES_LABELS
 from avo_xai.data.masks import MaskFolder
-from avo_xai.data.segmenter import HFSegmenter, cached_masks, cityscapes_lookup, write_masks
+from avo_xai.models.segmenter import HFSegmenter, cached_masks, cityscapes_lookup, write_masks
 from avo_xai.errors import AvoXaiError, DataError
 
 transformers = pytest.importorskip("transformers")

@@ -9,8 +9,8 @@ import pytest
 import torch
 
 from avo_xai.geometry import se3_exp, se3_log
-from avo_xai.models.checkpoint import load_checkpoint
-from avo_xai.models.config import CONFIGS
+from avo_xai.models.vonet.checkpoint import load_checkpoint
+from avo_xai.models.vonet.config import CONFIGS
 from avo_xai.training.data import WindowSampler, load_sequence_data, make_batch
 from avo_xai.training.loss import LearnedAxisWeights, PaperLoss, geodesic_residual, target_statistics
 from avo_xai.training.trainer import TrainSettings, state_path, train
@@ -115,6 +115,18 @@ def test_skipping_windows_take_every_other_frame_and_compose_the_motion(synth_ro
     assert {win.stride for b in plain.train_batches(0) for win in b} == {1}
 
 
+def test_gray_windows_look_like_a_gray_camera(synth_root):
+    data = [load_sequence_data(synth_root, "00", (32, 104), progress=False)]
+    sampler = WindowSampler([data[0].n_pairs], 3, 3, 2, 0.0, seed=0)
+    w = sampler.train_batches(0)[0]
+    colour, T = make_batch(data, w)
+    gray, T_gray = make_batch(data, w, gray=np.array([True, False]))
+    assert torch.equal(T, T_gray) and torch.equal(gray[1], colour[1])
+    assert torch.equal(gray[0, :, 0], gray[0, :, 1]) and torch.equal(gray[0, :, 0], gray[0, :, 2])
+    luma = 0.299 * (colour[0, :, 0] + 0.5) + 0.587 * (colour[0, :, 1] + 0.5) + 0.114 * (colour[0, :, 2] + 0.5)
+    assert torch.allclose(gray[0, :, 0] + 0.5, luma, atol=1e-6)
+
+
 def test_edited_steps_show_what_their_target_says(synth_root):
     """Static, reversed and black pairs and dropped frames: the pair of each step and its target
     agree (frame t twice: no motion; (t, t-1): the inverse; black: none; a dropped frame: the
@@ -152,6 +164,7 @@ def test_edited_steps_show_what_their_target_says(synth_root):
         PairEdits(static=0.6, reversed=0.5)
 
 
+@pytest.mark.slow
 def test_training_writes_a_checkpoint_and_resumes(synth_root, tmp_path):
     settings = TrainSettings(arch="avo", config=CONFIGS["tiny"], train_seqs=("00", "01"), data_root=str(synth_root),
                              data_label="unit-test synthetic", epochs=1, batch_size=4, min_len=2, max_len=4,
@@ -182,7 +195,7 @@ def test_training_writes_a_checkpoint_and_resumes(synth_root, tmp_path):
     assert ft.history[0]["val_loss"] < first.history[0]["val_loss"] * 1.5
     init = load_checkpoint(tmp_path / "ft.pt").provenance["init"]
     assert init["sha256"] == load_checkpoint(out).sha256 and init["epochs"] == 2
-    from avo_xai.models.zoo import training_stages
+    from avo_xai.models.vonet.zoo import training_stages
 
     stages = training_stages(load_checkpoint(tmp_path / "ft.pt").provenance)
     assert [st["epochs"] for st in stages] == [2, 1] and stages[1]["settings"]["init"] == str(out)
@@ -194,8 +207,8 @@ def test_training_writes_a_checkpoint_and_resumes(synth_root, tmp_path):
     train(larger, tmp_path / "ft48.pt", progress=False)
     big = load_checkpoint(tmp_path / "ft48.pt")
     assert big.config.input_size == (48, 160) and big.provenance["init"]["sha256"] == init["sha256"]
-    from avo_xai.models.checkpoint import load_into
-    from avo_xai.models.vonet import VONet
+    from avo_xai.models.vonet.checkpoint import load_into
+    from avo_xai.models.vonet.network import VONet
 
     with pytest.raises(Exception, match="input 32x104"):
         load_into(VONet("avo", CONFIGS["tiny"].with_input_size((48, 160))), load_checkpoint(out))
@@ -207,6 +220,7 @@ def test_training_writes_a_checkpoint_and_resumes(synth_root, tmp_path):
     assert again.history[0]["val_loss"] == pytest.approx(first.history[0]["val_loss"], rel=1e-6)
 
 
+@pytest.mark.slow
 def test_learned_loss_weighting_trains_resumes_and_reports_the_papers_loss(synth_root, tmp_path):
     settings = TrainSettings(arch="deepvo", config=CONFIGS["tiny"], train_seqs=("00",), data_root=str(synth_root),
                              data_label="unit-test synthetic", epochs=1, batch_size=4, min_len=1, max_len=2,
@@ -228,16 +242,16 @@ def test_learned_loss_weighting_trains_resumes_and_reports_the_papers_loss(synth
     waited = train(TrainSettings(**{**settings.__dict__, "weight_warmup": 1}), tmp_path / "w.pt", progress=False)
     assert waited.history[0]["axis_scales"] == [1.0] * 6
     assert waited.history[0]["val_loss"] == pytest.approx(waited.history[0]["val_paper_loss"], rel=1e-5)
-    # the paper's weighting keeps its old settings record (and no extra history fields)
+    # the paper's weighting records itself (and no extra history fields)
     plain = train(TrainSettings(**{**settings.__dict__, "loss_weighting": "paper"}), tmp_path / "p.pt", progress=False)
-    assert "loss_weighting" not in load_checkpoint(tmp_path / "p.pt").provenance["settings"]
+    assert load_checkpoint(tmp_path / "p.pt").provenance["settings"]["loss_weighting"] == "paper"
     assert "val_paper_loss" not in plain.history[0]
     with pytest.raises(Exception, match="unknown loss weighting"):
         train(TrainSettings(**{**settings.__dict__, "loss_weighting": "l1"}), tmp_path / "x.pt", progress=False)
 
 
 def test_bf16_encoder_autocast_keeps_the_pose_in_float32():
-    from avo_xai.models.vonet import VONet
+    from avo_xai.models.vonet.network import VONet
 
     torch.manual_seed(0)
     model = VONet("avo", CONFIGS["tiny"]).eval()
@@ -255,6 +269,7 @@ def test_bf16_encoder_autocast_keeps_the_pose_in_float32():
 
 
 @pytest.mark.filterwarnings("ignore:--precision bf16 on a CPU without")  # the warning has its own test
+@pytest.mark.slow
 def test_ema_training_validates_and_saves_the_averaged_weights(synth_root, tmp_path):
     settings = TrainSettings(arch="deepvo", config=CONFIGS["tiny"], train_seqs=("00", "01"), data_root=str(synth_root),
                              data_label="unit-test synthetic", epochs=1, batch_size=4, min_len=1, max_len=2,
@@ -303,6 +318,7 @@ def test_bf16_on_a_cpu_without_native_bfloat16_warns_before_training(synth_root,
     assert not [w for w in caught if "AVX512-BF16" in str(w.message)]
 
 
+@pytest.mark.slow
 def test_extra_roots_join_the_training_set(synth_root, tmp_path_factory, tmp_path):
     from avo_xai.data.synthetic import SequenceSpec, write_sequence
 
@@ -320,10 +336,11 @@ def test_extra_roots_join_the_training_set(synth_root, tmp_path_factory, tmp_pat
     assert one["n_train_pairs"] + one["n_val_pairs"] == 2 * 59
     assert two["n_train_pairs"] + two["n_val_pairs"] == 4 * 59
     assert two["extra_roots"] == [str(other)] and two["settings"]["extra_roots"] == [str(other)]
-    # runs without the newer options keep their old settings
-    assert not {"extra_roots", "precision", "ema"} & set(one["settings"])
+    # every setting is recorded, the defaults too
+    assert one["settings"]["extra_roots"] == [] and one["settings"]["precision"] == "fp32"
 
 
+@pytest.mark.slow
 def test_train_cli_extra_seeds_render_more_builtin_worlds(synth_root, tmp_path, monkeypatch, capsys):
     from avo_xai.cli.main import main
     from avo_xai.data import builtin
@@ -346,6 +363,7 @@ def test_train_cli_extra_seeds_render_more_builtin_worlds(synth_root, tmp_path, 
     assert "does not combine with --kitti-root" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_train_cli_on_kitti_layout(synth_root, tmp_path, capsys, monkeypatch):
     from avo_xai.cli.main import main
 

@@ -10,7 +10,7 @@ import pytest
 
 from avo_xai.cli.main import main
 
-pytestmark = pytest.mark.xdist_group("trust")
+pytestmark = [pytest.mark.xdist_group("trust"), pytest.mark.slow]
 
 FAST = ["--sanity-frames", "2", "--sanity-steps", "4", "--steps", "8", "--patch", "8", "--road-every", "3",
         "--curve-steps", "6", "--n-random", "2"]
@@ -29,21 +29,30 @@ def trust_run(tiny_checkpoints, kitti_mini, tmp_path_factory):
 def test_trust_bundle_holds_every_check(trust_run):
     t = pd.read_csv(trust_run / "trust.csv")
     assert list(t.columns) == ["model", "method", "check", "metric", "stage", "value"]
-    assert set(t["method"]) == {"ig", "saliency"} and t["model"].nunique() == 2
+    assert set(t["method"]) == {"ig", "saliency", "-"} and t["model"].nunique() == 2  # "-": checks of the model
     checks = set(t["check"])
-    assert {"coverage", "cascading_randomisation", "deletion", "insertion", "infidelity", "memory"} <= checks
+    assert {"coverage", "cascading_randomisation", "deletion", "insertion", "infidelity", "memory",
+            "input_dependence"} <= checks
+    assert set(t[t["method"] == "-"]["check"]) == {"input_dependence"}
+    iv = pd.read_csv(trust_run / "intervals.csv")
+    assert {"memory", "input_dependence"} <= set(iv["check"]) and {"interval", "difference"} == set(iv["kind"])
+    assert (iv["ci_low"] <= iv["estimate"] + 1e-12).all() and (iv["estimate"] <= iv["ci_high"] + 1e-12).all()
     stages = t[(t["check"] == "cascading_randomisation") & (t["metric"] == "spearman")]
     assert stages.groupby(["model", "method"]).size().min() >= 11  # head .. conv1
     road = t[(t["check"] == "deletion") & (t["stage"] == "road")]
     assert len(road) and road["value"].notna().all()
     mem = pd.read_csv(trust_run / "memory.csv")
     assert np.allclose((mem["pair_share"] + mem["memory_share"] - 1).abs(), mem["completeness"], atol=1e-6)
+    # by intervention: the change when the pair alone (the state alone) is replaced, over the same gap
+    gap = mem["f_input"] - mem["f_baseline"]
+    assert np.allclose(mem["pair_effect_share"], (mem["f_input"] - mem["f_pairless"]) / gap)
+    assert np.allclose(mem["memory_effect_share"], (mem["f_input"] - mem["f_memoryless"]) / gap)
     cov = pd.read_csv(trust_run / "coverage.csv")
     ig = cov[cov["method"] == "ig"]
     assert np.allclose(ig["covered_share"], (ig["F(x)"] - ig["F(baseline)"]) / ig["F(x)"])
     vs = pd.read_csv(trust_run / "faithfulness_vs_random.csv")
     assert {"ci_low", "ci_high", "difference"} <= set(vs.columns)
-    for png in ("sanity.png", "faithfulness.png", "memory.png"):
+    for png in ("sanity.png", "faithfulness.png", "memory.png", "input_dependence.png", "intervals.png"):
         assert (trust_run / png).stat().st_size > 1000
     manifest = json.loads((trust_run / "manifest.json").read_text())
     assert manifest["kind"] == "trust" and manifest["parameters"]["trust_methods"] == ["ig", "saliency"]

@@ -10,8 +10,14 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from avo_xai.analyses.intervals import FrameStatistic, entropy_bits, frame_differences, mean, model_intervals
+from avo_xai.stats.bootstrap import FrameStatistic, entropy_bits, frame_differences, mean, model_intervals
 from avo_xai.attribution.result import AttributionResult
+from avo_xai.errors import ResultError
+from avo_xai.report.folder import RERUN, Layout, ResultFolder
+from avo_xai.report.html import Section, table
+from avo_xai.report.writer import ResultWriter
+from avo_xai.results import ResultKind, register_kind
+from avo_xai.viz.plots import timeline_figure
 
 COLUMNS = ["model", "frame", "category", "mass", "share", "area_share", "density"]
 
@@ -56,7 +62,7 @@ class ConsistencyResult:
         """Per model: top-category switches, the dominant category and its share of frames,
         entropy (bits) of the top-category distribution; ``ci_low``/``ci_high`` (switch rate) and
         ``entropy_ci_low``/``entropy_ci_high`` are block-bootstrap intervals over frames
-        (``bootstrap``: arguments of :func:`~avo_xai.analyses.intervals.block_bootstrap`). The
+        (``bootstrap``: arguments of :func:`~avo_xai.stats.bootstrap.block_bootstrap`). The
         plug-in entropy of a resample is biased low, and so is its percentile interval."""
         frames = self.frame_table()
         ci = model_intervals(frames, self._statistics(frames), **bootstrap).set_index(["model", "statistic"])
@@ -79,7 +85,7 @@ class ConsistencyResult:
     def differences(self, **bootstrap) -> pd.DataFrame:
         """Paired differences (model_a minus model_b, the same frame blocks for both) of switch
         rate and entropy between every pair of models; the columns of
-        :data:`~avo_xai.analyses.intervals.DIFFERENCE_COLUMNS`."""
+        :data:`~avo_xai.stats.bootstrap.DIFFERENCE_COLUMNS`."""
         frames = self.frame_table()
         return frame_differences(frames, self._statistics(frames), **bootstrap)
 
@@ -125,42 +131,72 @@ def run_consistency(results: dict[str, AttributionResult], segmentation, seq: st
                              notes=list(segmentation.notes))
 
 
+# -- the result folder ------------------------------------------------------------------------------
+def report_figures(folder: ResultFolder) -> list[tuple[str, object]]:
+    """The top-category timeline of every model, drawn from top.csv and categories.json."""
+    seq = folder.parameters("seq")["seq"]
+    top = folder.csv("top.csv")
+    colors = {k: tuple(v) for k, v in folder.json("categories.json", dict).items()}
+    unknown = sorted(set(top["category"].astype(str)) - set(colors))
+    if unknown:
+        raise ResultError(f"{folder / 'top.csv'} names categories that {folder / 'categories.json'} has no "
+                          f"colour for ({', '.join(unknown[:5])}); {RERUN}")
+    return [("timeline", timeline_figure(top, colors, title=f"top salient category, sequence {seq}"))]
+
+
+def report_sections(folder: ResultFolder, layout: Layout) -> list[Section]:
+    """The report sections of a consistency result folder, from its files alone."""
+    compact = layout.compact
+    from avo_xai.report.frame_viewer import prediction_sections
+
+    p = folder.parameters("seq", "frames")
+    return [
+        Section(f"Salient-category consistency: sequence {p['seq']}, frames {p['frames']}", banners=folder.banners(),
+                text=[
+            f"For each frame the category with the largest share of attribution mass ({folder.manifest.get('origin', '')}); "
+            "switches count changes of the top category between consecutive frames, entropy is that of the "
+            "top-category distribution (bits).", *folder.interval_text("differences.csv")],
+            notes=folder.manifest.get("notes", []),
+            figures=folder.figure_sections(), tables=[table(folder.csv("summary.csv"), "summary per model",
+                                                            index=False)]),
+        *prediction_sections(folder, compact, viewer=False),  # a consistency report has no frame viewer
+        *folder.moving(folder.manifest.get("moving_origin", "")),
+        Section("Mean share, area share and density per category", tables=[table(folder.csv("category_means.csv"),
+                                                                                  index=False)]),
+        folder.provenance(),
+    ]
+
+
+_DIFFERENCES = (("model_a", "model_b", "statistic", "difference", "ci_low", "ci_high"), ("difference", "ci_low", "ci_high"))
+KIND = register_kind(ResultKind(
+    name="consistency", sections=report_sections, figures=report_figures,
+    tables={"top.csv": (("model", "frame", "category"), ("frame",)), "summary.csv": (("model",), ()),
+            "category_means.csv": (("model", "category"), ()), "differences.csv": _DIFFERENCES},
+    title=lambda m: f"Consistency: sequence {m['parameters']['seq']}"))
+
+
 def write_consistency(result: ConsistencyResult, run, out, source, segmentation) -> Path:
     """consistency.csv, top.csv, summary.csv, differences.csv, category means, moving share (summary and
     differences), timeline, report."""
-    import json
-
-    from avo_xai._fs import atomic_dir
     from avo_xai.analyses.moving import moving_differences, moving_share, moving_summary
-    from avo_xai.report.html import figure_to_png, render_report
-    from avo_xai.report.sections import figures, sections
-    from avo_xai.results import build_manifest, checkpoint_record, write_manifest
+    from avo_xai.analyses.saliency import prediction, prediction_extras
 
-    with atomic_dir(out) as tmp:
-        result.table.to_csv(tmp / "consistency.csv", index=False)
-        result.top().to_csv(tmp / "top.csv", index=False)
-        result.summary().to_csv(tmp / "summary.csv", index=False)
-        result.differences().to_csv(tmp / "differences.csv", index=False)
+    params = {"seq": result.seq, "frames": f"{run.frames.start}:{run.frames.stop}", **run.settings.to_dict()}
+    with ResultWriter(KIND, out, params, checkpoints=run.checkpoints, subtitle=source.label,
+                      data={"source": source.label, "root": str(source.root), "masks": result.origin}) as w:
+        w.table("consistency.csv", result.table)
+        w.table("top.csv", result.top())
+        w.table("summary.csv", result.summary())
+        w.table("differences.csv", result.differences())
         means = result.table.groupby(["model", "category"], sort=False)[["share", "area_share", "density"]].mean()
-        means.reset_index().sort_values(["model", "share"], ascending=[True, False]).to_csv(
-            tmp / "category_means.csv", index=False)
-        (tmp / "categories.json").write_text(json.dumps({k: list(v) for k, v in result.label_colors.items()}))
+        w.table("category_means.csv", means.reset_index().sort_values(["model", "share"], ascending=[True, False]))
+        w.json("categories.json", {k: list(v) for k, v in result.label_colors.items()}, indent=None)
         per_frame = pd.concat([moving_share(r, segmentation.moving) for r in run.results.values()], ignore_index=True)
-        per_frame.to_csv(tmp / "moving_share.csv", index=False)
-        moving_summary(per_frame).to_csv(tmp / "moving_share_summary.csv", index=False)
-        moving_differences(per_frame).to_csv(tmp / "moving_share_differences.csv", index=False)
-        params = {"seq": result.seq, "frames": f"{run.frames.start}:{run.frames.stop}", **run.settings.to_dict()}
-        from avo_xai.analyses.saliency import prediction, prediction_extras
-
-        extra = {"origin": result.origin, "moving_origin": segmentation.moving_origin, "notes": result.notes,
-                 "cache_hits": run.cache_hits, "computed_frames": run.computed, "models": run.models,
-                 "runner": run.runner, "wall_seconds": round(run.wall_seconds, 2), "context": run.contexts,
-                 "shards": run.shards}
-        extra.update(prediction_extras(run, tmp, prediction(run)))  # prediction.csv and the banners
-        write_manifest(tmp, build_manifest(
-            "consistency", params, checkpoints={n: checkpoint_record(c) for n, c in run.checkpoints.items()},
-            data={"source": source.label, "root": str(source.root), "masks": result.origin}, extra=extra))
-        for name, fig in figures(tmp):
-            (tmp / f"{name}.png").write_bytes(figure_to_png(fig, dpi=150))
-        render_report(tmp / "report.html", f"Consistency: sequence {result.seq}", sections(tmp), subtitle=source.label)
+        w.table("moving_share.csv", per_frame)
+        w.table("moving_share_summary.csv", moving_summary(per_frame))
+        w.table("moving_share_differences.csv", moving_differences(per_frame))
+        w.extra(origin=result.origin, moving_origin=segmentation.moving_origin, notes=result.notes,
+                cache_hits=run.cache_hits, computed_frames=run.computed, models=run.models, runner=run.runner,
+                wall_seconds=round(run.wall_seconds, 2), context=run.contexts, shards=run.shards)
+        w.extra(**prediction_extras(run, w.folder, prediction(run)))  # prediction.csv and the banners
     return Path(out)

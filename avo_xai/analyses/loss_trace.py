@@ -11,14 +11,18 @@ import numpy as np
 import pandas as pd
 import torch
 
-from avo_xai.analyses.intervals import FrameStatistic, frame_differences, mean, model_intervals, std
+from avo_xai.stats.bootstrap import FrameStatistic, frame_differences, mean, model_intervals, std
 from avo_xai.data.kitti import KittiSequence
 from avo_xai.errors import AvoXaiError
 from avo_xai.geometry import se3_exp, se3_inverse, targets_from_poses
 from avo_xai.inference.frames import FrameStack
-from avo_xai.inference.runner import predict_sequence
-from avo_xai.models.checkpoint import Checkpoint
-from avo_xai.models.vonet import VONet
+from avo_xai.inference.predict import predict_sequence
+from avo_xai.models.protocol import VOModel
+from avo_xai.report.folder import Layout, ResultFolder
+from avo_xai.report.html import Section, table
+from avo_xai.report.writer import ResultWriter
+from avo_xai.results import ResultKind, register_kind
+from avo_xai.viz.plots import loss_figure
 from avo_xai.training.loss import PaperLoss
 
 
@@ -32,13 +36,13 @@ class LossTrace:
     moving_area: pd.Series | None
     moving_origin: str = ""
     backend: str = "torch"
-    checkpoints: dict[str, Checkpoint] = field(default_factory=dict)
+    checkpoints: dict[str, object] = field(default_factory=dict)
 
     def fluctuation(self, **bootstrap) -> pd.DataFrame:
         """Per model: mean and std of the loss, its largest frame-to-frame jump, mean errors and
         the share of the loss on each axis; ``<statistic>_ci_low``/``_ci_high`` are block-bootstrap
         intervals over frames of the statistics in :data:`FLUCTUATION` (``bootstrap``: arguments
-        of :func:`~avo_xai.analyses.intervals.block_bootstrap`). The largest jump has none: the
+        of :func:`~avo_xai.stats.bootstrap.block_bootstrap`). The largest jump has none: the
         bootstrap does not hold for a maximum."""
         ci = model_intervals(self.table, FLUCTUATION, **bootstrap).set_index(["model", "statistic"])
         rows = []
@@ -56,7 +60,7 @@ class LossTrace:
     def fluctuation_differences(self, **bootstrap) -> pd.DataFrame:
         """Paired differences (model_a minus model_b, the same frame blocks for both) of the
         :data:`FLUCTUATION` statistics between every pair of models; the columns of
-        :data:`~avo_xai.analyses.intervals.DIFFERENCE_COLUMNS`."""
+        :data:`~avo_xai.stats.bootstrap.DIFFERENCE_COLUMNS`."""
         return frame_differences(self.table, FLUCTUATION, **bootstrap)
 
     def _repr_html_(self) -> str:
@@ -89,7 +93,7 @@ def per_frame_errors(xi: np.ndarray, T_star: np.ndarray, target_cov: np.ndarray)
                          **{f"loss_{axis}": shares[:, k] for k, axis in enumerate(AXES)}})
 
 
-def run_loss_trace(models: dict[str, tuple[VONet, Checkpoint]], sequence: KittiSequence, frames: range,
+def run_loss_trace(models: dict[str, tuple[VOModel, object]], sequence: KittiSequence, frames: range,
                    backend: str = "torch", onnx_paths: dict[str, Path] | None = None, segmentation=None,
                    progress: bool = True) -> LossTrace:
     """Run each model from frame 0 (its recurrent state as in the full sequence) up to the range."""
@@ -121,26 +125,51 @@ def run_loss_trace(models: dict[str, tuple[VONet, Checkpoint]], sequence: KittiS
                      backend=backend, checkpoints={n: c for n, (_, c) in models.items()})
 
 
+# -- the result folder ------------------------------------------------------------------------------
+def report_figures(folder: ResultFolder) -> list[tuple[str, object]]:
+    """The loss trace with the moving-object area, drawn from the folder's tables."""
+    seq = folder.parameters("seq")["seq"]
+    mv = folder.csv("moving_area.csv", required=False)
+    series = mv.set_index("frame")["moving_area"] if mv is not None else None
+    return [("loss_trace", loss_figure(folder.csv("loss.csv"), series, title=f"sequence {seq}"))]
+
+
+def report_sections(folder: ResultFolder, layout: Layout) -> list[Section]:
+    """The report sections of a loss result folder, from its files alone."""
+    compact = layout.compact
+    p = folder.parameters("seq", "frames")
+    return [
+        Section(f"Loss trace: sequence {p['seq']}, frames {p['frames']}", text=[
+            "The paper's frame-to-frame loss 1/2 g^T Sigma^-1 g (each checkpoint's training covariance) per "
+            f"model; shaded: the share of the image covered by {folder.manifest.get('moving_origin', 'moving objects')}. "
+            "The share_ columns split the loss among the axes x y z rx ry rz (translation first).",
+            *folder.interval_text("fluctuation_differences.csv")],
+            figures=folder.figure_sections(), tables=[table(folder.csv("fluctuation.csv"), "fluctuation per model",
+                                                            index=False)]),
+        *([] if compact else [Section("Per-frame values", tables=[table(folder.csv("loss.csv"), index=False)])]),
+        folder.provenance(),
+    ]
+
+
+_DIFFERENCES = (("model_a", "model_b", "statistic", "difference", "ci_low", "ci_high"), ("difference", "ci_low", "ci_high"))
+KIND = register_kind(ResultKind(
+    name="loss", sections=report_sections, figures=report_figures,
+    tables={"loss.csv": (("model", "frame", "loss"), ("frame", "loss")),
+            "moving_area.csv": (("frame", "moving_area"), ("frame", "moving_area")),
+            "fluctuation.csv": (("model",), ()), "fluctuation_differences.csv": _DIFFERENCES},
+    title=lambda m: f"Loss trace: sequence {m['parameters']['seq']}"))
+
+
 def write_loss_trace(trace: LossTrace, out, source) -> Path:
     """loss.csv, moving_area.csv, fluctuation.csv, fluctuation_differences.csv, loss_trace.png, manifest
     and report."""
-    from avo_xai._fs import atomic_dir
-    from avo_xai.report.html import figure_to_png, render_report
-    from avo_xai.report.sections import figures, sections
-    from avo_xai.results import build_manifest, checkpoint_record, write_manifest
-
-    with atomic_dir(out) as tmp:
-        trace.table.to_csv(tmp / "loss.csv", index=False)
+    params = {"seq": trace.seq, "frames": f"{trace.frames.start}:{trace.frames.stop}", "backend": trace.backend}
+    with ResultWriter(KIND, out, params, checkpoints=trace.checkpoints,
+                      data={"source": source.label, "root": str(source.root)}, subtitle=source.label) as w:
+        w.table("loss.csv", trace.table)
         if trace.moving_area is not None:
-            trace.moving_area.rename_axis("frame").reset_index().to_csv(tmp / "moving_area.csv", index=False)
-        trace.fluctuation().to_csv(tmp / "fluctuation.csv", index=False)
-        trace.fluctuation_differences().to_csv(tmp / "fluctuation_differences.csv", index=False)
-        params = {"seq": trace.seq, "frames": f"{trace.frames.start}:{trace.frames.stop}", "backend": trace.backend}
-        write_manifest(tmp, build_manifest(
-            "loss", params, checkpoints={n: checkpoint_record(c) for n, c in trace.checkpoints.items()},
-            data={"source": source.label, "root": str(source.root)},
-            extra={"moving_origin": trace.moving_origin, "models": list(trace.checkpoints)}))
-        for name, fig in figures(tmp):
-            (tmp / f"{name}.png").write_bytes(figure_to_png(fig, dpi=150))
-        render_report(tmp / "report.html", f"Loss trace: sequence {trace.seq}", sections(tmp), subtitle=source.label)
+            w.table("moving_area.csv", trace.moving_area.rename_axis("frame").reset_index())
+        w.table("fluctuation.csv", trace.fluctuation())
+        w.table("fluctuation_differences.csv", trace.fluctuation_differences())
+        w.extra(moving_origin=trace.moving_origin, models=list(trace.checkpoints))
     return Path(out)

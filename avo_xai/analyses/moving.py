@@ -13,7 +13,7 @@ from collections.abc import Callable
 import numpy as np
 import pandas as pd
 
-from avo_xai.analyses.intervals import FrameStatistic, frame_differences, model_intervals, ratio_of_means
+from avo_xai.stats.bootstrap import FrameStatistic, frame_differences, model_intervals, ratio_of_means
 from avo_xai.attribution.result import AttributionResult
 
 MaskFn = Callable[[int, tuple[int, int]], np.ndarray]  # (frame, size) -> bool mask
@@ -51,7 +51,7 @@ def moving_summary(table: pd.DataFrame, **bootstrap) -> pd.DataFrame:
     ratio, "attribution on moving objects relative to their area" (1: no preference, < 1: the
     model looks at them less than their area would suggest), with ``ci_low`` and ``ci_high``,
     the ratio's block-bootstrap interval over frames (``bootstrap``: arguments of
-    :func:`~avo_xai.analyses.intervals.block_bootstrap`)."""
+    :func:`~avo_xai.stats.bootstrap.block_bootstrap`)."""
     rows = []
     ci = model_intervals(table, RATIO, **bootstrap).set_index("model")
     for model, g in table.groupby("model", sort=False):
@@ -68,5 +68,5 @@ def moving_summary(table: pd.DataFrame, **bootstrap) -> pd.DataFrame:
 def moving_differences(table: pd.DataFrame, **bootstrap) -> pd.DataFrame:
     """Paired differences of ``share_to_area_ratio`` between every pair of models (model_a
     minus model_b over the frames both have, the same frame blocks for both), with interval
-    and ``significant``; the columns of :data:`~avo_xai.analyses.intervals.DIFFERENCE_COLUMNS`."""
+    and ``significant``; the columns of :data:`~avo_xai.stats.bootstrap.DIFFERENCE_COLUMNS`."""
     return frame_differences(table, RATIO, **bootstrap)

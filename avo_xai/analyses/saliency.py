@@ -8,6 +8,8 @@ does not grow with the number of frames, and every summary reads them back one a
 
 from __future__ import annotations
 
+import base64
+import os
 import shutil
 import tempfile
 import time
@@ -15,23 +17,32 @@ import warnings
 import weakref
 from dataclasses import dataclass, field
 from pathlib import Path
+from urllib.parse import quote
 
 import numpy as np
+import pandas as pd
 
 from avo_xai.attribution.cache import AttributionCache
-from avo_xai.attribution.engine import IGSettings, completeness_warning
+from avo_xai.attribution.engine import AttributionSettings, completeness_warning
 from avo_xai.attribution.result import AttributionResult, StoredFrames
 from avo_xai.attribution.shards import (
     SHARD_FRAMES,
     ShardJob,
+    context_task,
     light_checkpoint,
-    plan_context,
     plan_shards,
     run_shard,
 )
 from avo_xai.data.kitti import KittiSequence
-from avo_xai.models.checkpoint import Checkpoint
-from avo_xai.models.vonet import VONet
+from avo_xai.errors import ResultError
+from avo_xai.report.folder import RERUN, Layout, ResultFolder
+from avo_xai.report.html import Figure, Section, table
+from avo_xai.trust.report import linked_trust
+from avo_xai.report.writer import ResultWriter
+from avo_xai.results import ResultKind, register_kind
+from avo_xai.trust.input_dependence import flag_sentences, looks_section, probe_models
+from avo_xai.viz.plots import image_sheet
+from avo_xai.models.protocol import VOModel
 from avo_xai.viz.overlay import StreamingClip, red_overlay, side_by_side, signed_overlay, to_native
 
 CLIP_PERCENTILE = 99.0
@@ -47,9 +58,9 @@ class SaliencyRun:
 
     sequence: KittiSequence
     frames: range
-    settings: IGSettings
+    settings: AttributionSettings
     results: dict[str, AttributionResult]
-    checkpoints: dict[str, Checkpoint]
+    checkpoints: dict[str, object]
     data_label: str = ""
     seconds: dict[str, float] = field(default_factory=dict)
     cache_hits: int = 0
@@ -58,6 +69,7 @@ class SaliencyRun:
     contexts: dict[str, dict] = field(default_factory=dict)  # how each model's shard starts were found
     runner: dict = field(default_factory=dict)
     wall_seconds: float = 0.0
+    looks: pd.DataFrame | None = None  # does each model look? the input-dependence probes
     _clips: dict = field(default_factory=dict, repr=False)
 
     @property
@@ -111,8 +123,8 @@ def _ground_truth(sequence: KittiSequence, frames: range) -> dict[int, np.ndarra
     return {t: np.asarray(rel[t - 1], np.float32)[None] for t in frames}
 
 
-def run_saliency(models: dict[str, tuple[VONet, Checkpoint]], sequence: KittiSequence, frames: range,
-                 settings: IGSettings = IGSettings(), cache: AttributionCache | None = None,
+def run_saliency(models: dict[str, tuple[VOModel, object]], sequence: KittiSequence, frames: range,
+                 settings: AttributionSettings = AttributionSettings(), cache: AttributionCache | None = None,
                  data_label: str = "", progress: bool = True, method="ig", labels=None, runner=None,
                  shard_frames: int = SHARD_FRAMES, workdir: str | Path | None = None,
                  device: str | None = None) -> SaliencyRun:
@@ -137,7 +149,7 @@ def run_saliency(models: dict[str, tuple[VONet, Checkpoint]], sequence: KittiSeq
     ctx_args = [(handles[name], light[name], str(sequence.dataset.root), sequence.camera, sequence.seq,
                  [s for s in shards if s.model == name], settings, cache_root, name)
                 for name in models]
-    plans = {p.model: p for p in runner.map(_context_task, ctx_args, weights=[1] * len(ctx_args),
+    plans = {p.model: p for p in runner.map(context_task, ctx_args, weights=[1] * len(ctx_args),
                                             desc="context", progress=False)}
     jobs = [(ShardJob(shard=s, checkpoint=light[s.model], data_root=str(sequence.dataset.root),
                       camera=sequence.camera, settings=settings, start=plans[s.model].starts[s.start],
@@ -190,6 +202,7 @@ def run_saliency(models: dict[str, tuple[VONet, Checkpoint]], sequence: KittiSeq
                       contexts={n: p.record() for n, p in plans.items()},
                       runner={**runner.describe(), "shard_frames": shard_frames, "shards": len(shards)},
                       wall_seconds=time.perf_counter() - t_run)
+    run.looks = probe_models(models, sequence, frames)  # a few forwards a frame: beside every map
     return run
 
 
@@ -207,15 +220,6 @@ class _TemporaryFolder:
     def __init__(self) -> None:
         self.path = Path(tempfile.mkdtemp(prefix="avo-xai-run-"))
         weakref.finalize(self, shutil.rmtree, str(self.path), True)
-
-
-def _context_task(model, ckpt, data_root, camera, seq, shards, settings, cache_root, name):
-    """The shard starts of one model (a task, so that on a cluster a GPU worker runs it)."""
-    from avo_xai.data.kitti import KittiOdometry
-
-    sequence = KittiOdometry(data_root).sequence(seq, camera=camera)
-    cache = AttributionCache(cache_root) if cache_root is not None else None
-    return plan_context(model, ckpt, sequence, shards, settings, cache=cache, name=name)
 
 
 def _record(model, ckpt, name, settings, method, seq, data_label) -> AttributionResult:
@@ -253,6 +257,84 @@ def _shrink(img: np.ndarray) -> np.ndarray:
     return cv2.resize(img, (ANIMATION_MAX_WIDTH, round(h * ANIMATION_MAX_WIDTH / w)), interpolation=cv2.INTER_AREA)
 
 
+# -- the result folder ------------------------------------------------------------------------------
+def report_figures(folder: ResultFolder) -> list[tuple[str, object]]:
+    """Three panels of the range (first, middle, last) on one sheet."""
+    panels = sorted((folder / "panels").glob("*.png"))
+    pick = [panels[0], panels[len(panels) // 2], panels[-1]] if len(panels) >= 3 else panels
+    if not pick:
+        raise ResultError(f"{folder / 'panels'} holds no PNG panels, so {folder} is an incomplete result; {RERUN}")
+    return [("saliency_panels", image_sheet([(f"frame {int(p.stem)}" if p.stem.isdigit() else p.stem, folder.image(p))
+                                             for p in pick]))]
+
+
+def report_sections(folder: ResultFolder, layout: Layout) -> list[Section]:
+    """The report sections of a saliency result folder, from its files alone."""
+    compact = layout.compact
+    from avo_xai.report.frame_viewer import ANIMATION_BUDGET, per_frame_table, prediction_sections, viewer_section
+
+    p = folder.parameters("seq", "frames", "target", "baseline", "steps", "clip_percentile", "clip_value")
+    comp = folder.csv("completeness.csv")
+    banners = folder.banners()
+    anim = next(iter(sorted(folder.path.glob("saliency.*"))), None)
+    figs = folder.figure_sections()
+    anim_links = []
+    if anim is not None and not compact:
+        size = anim.stat().st_size
+        if size <= ANIMATION_BUDGET:
+            mime = "image/gif" if anim.suffix == ".gif" else "video/mp4"
+            figs.append(Figure(f"data:{mime};base64," + base64.b64encode(anim.read_bytes()).decode("ascii"),
+                               f"animation of frames {p['frames']}"))
+        else:  # a long run's animation stays a file beside the report, which stays small
+            href = anim.name if layout.report_dir is None else Path(os.path.relpath(anim.resolve(), layout.report_dir)).as_posix()
+            anim_links.append((f"animation of frames {p['frames']} ({anim.name}, {size / 1e6:.0f} MB, in "
+                               f"{'this folder' if layout.report_dir is None else folder})", quote(href)))
+    methods = folder.manifest.get("methods") or ["ig"]
+    ig = methods == ["ig"]
+    agg = {"completeness": ["median", "max"]} if ig else {}
+    if "covered_share" in comp.columns:
+        agg["covered_share"] = ["median", "min"]
+    summary = comp.groupby("model").agg(agg) if agg else comp.groupby("model").size().to_frame("frames")
+    summary.columns = [" ".join(c) if isinstance(c, tuple) else c for c in summary.columns]
+    summary = summary.reset_index()
+    timings = pd.DataFrame(folder.manifest.get("timings", {})).T.reset_index(names="model")
+    what = "Integrated gradients" if ig else f"{', '.join(methods)} (captum)"
+    signed = p.get("map") == "signed"
+    colour = ("Red is evidence for more of the target, blue for less: the attribution summed over colour "
+              "channels and both frames with its sign," if signed else
+              "Red intensity is |attribution| summed over colour channels and over both frames of the pair,")
+    comp_notes = ([f"{int((comp['completeness'] > p.get('warn_above', 0.05)).sum())} frames above "
+                   f"{p.get('warn_above', 0.05):.0%}"] if ig and (comp["completeness"] > p.get("warn_above", 0.05)).any()
+                  else [])
+    return [
+        Section(f"Saliency: sequence {p['seq']}, frames {p['frames']}", text=[
+            f"{what} of {p['target']} with the {p['baseline']} baseline, {p['steps']} steps. {colour} upsampled "
+            f"to the native frame size; one colour scale (the {p['clip_percentile']:g}th percentile, "
+            f"{p['clip_value']:.3g}) is shared by every frame and model."], figures=figs, links=anim_links,
+            banners=banners),
+        *([] if compact else [viewer_section(folder, report_dir=layout.report_dir, viewer_id=layout.viewer_id)]),
+        *looks_section(folder),
+        *prediction_sections(folder, compact),
+        *folder.moving(folder.manifest.get("moving_origin", "")),
+        *linked_trust(folder),
+        Section("Completeness and coverage", text=[
+            "Completeness: |sum(attr) - (F(x) - F(baseline))| / |F(x) - F(baseline)| per frame (integration "
+            "error; raise --steps or pass --tolerance). Covered share: (F(x) - F(baseline)) / F(x), the part of "
+            "the output that the attribution explains at all; the rest is what the baseline pair already gives "
+            "(through the recurrent state, for instance; the static baseline leaves only the motion)."],
+            notes=comp_notes, tables=[table(summary, index=False)] + ([] if compact else
+                                                                      [per_frame_table(comp, "completeness.csv")])),
+        Section("Timings", tables=[table(timings, index=False)]),
+        folder.provenance(),
+    ]
+
+
+KIND = register_kind(ResultKind(
+    name="saliency", sections=report_sections, figures=report_figures, figure_files=False,
+    tables={"completeness.csv": (("model", "completeness"), ("completeness",))},
+    title=lambda m: f"Saliency: sequence {m['parameters']['seq']}, frames {m['parameters']['frames']}"))
+
+
 def write_saliency(run: SaliencyRun, out, source, animation: str = "gif", which: str = "combined",
                    segmentation=None, trust=None, captions=None) -> Path:
     """The saliency result folder: attributions (NPZ per frame), PNG panels at native resolution
@@ -261,83 +343,68 @@ def write_saliency(run: SaliencyRun, out, source, animation: str = "gif", which:
     :class:`~avo_xai.analyses.trust.TrustResult`) its folder as ``trust/``, linked from the
     report. ``captions(model, frame) -> str``: a line on each model's tile (its estimate).
     Frames are drawn and written one at a time."""
-    import json
-
     import pandas as pd
 
-    from avo_xai._fs import atomic_dir
     from avo_xai._progress import tqdm
-    from avo_xai.analyses.moving import moving_share, moving_summary
-    from avo_xai.report.html import render_report
-    from avo_xai.report.sections import sections
-    from avo_xai.results import build_manifest, checkpoint_record, write_manifest
+    from avo_xai.analyses.moving import moving_differences, moving_share, moving_summary
     from avo_xai.viz.overlay import write_animation, write_png
 
-    table = prediction(run)
-    if captions is None and table is not None:
-        from avo_xai.analyses.prediction import panel_caption
+    table_ = prediction(run)
+    if captions is None and table_ is not None:
+        from avo_xai.evaluation.prediction import panel_caption
 
-        rows = {(r["model"], int(r["frame"])): r for _, r in table.iterrows()}
+        rows = {(r["model"], int(r["frame"])): r for _, r in table_.iterrows()}
         captions = lambda name, t: panel_caption(rows[(name, t)]) if (name, t) in rows else ""  # noqa: E731
-    with atomic_dir(out) as tmp:
+    maps = {which: "panels"}
+    alt = _alternative_map(run, which)
+    if alt is not None:
+        maps[alt] = f"panels-{alt}"
+    clips = {m: run.clip(m) for m in maps}
+    params = {"seq": run.sequence.seq, "frames": f"{run.frames.start}:{run.frames.stop}",
+              "camera": run.sequence.camera, "map": which, "clip_percentile": CLIP_PERCENTILE,
+              "clip_value": clips[which], **run.settings.to_dict()}
+    with ResultWriter(KIND, out, params, checkpoints=run.checkpoints, subtitle=f"{', '.join(run.models)} on {source.label}",
+                      data={"source": source.label, "root": str(source.root),
+                            "native_size": list(run.sequence.image_size)}) as w:
         for name, res in run.results.items():
-            res.save(tmp / name)
-        maps = {which: "panels"}
-        alt = _alternative_map(run, which)
-        if alt is not None:
-            maps[alt] = f"panels-{alt}"
-        clips = {m: run.clip(m) for m in maps}
+            res.save(w.path(name))
         for folder in maps.values():
-            (tmp / folder).mkdir()
+            w.path(folder).mkdir()
         animated, anim_panels = _animation_frames(run.frames), []
         for t in tqdm(run.frames, desc="panels", unit="frame", leave=False):
             lines = {n: captions(n, t) for n in run.models} if captions is not None else None
             for m, folder in maps.items():
                 img = run.panel(t, clips[m], m, captions=lines)
-                write_png(tmp / folder / f"{t:06d}.png", img)
+                write_png(w.path(f"{folder}/{t:06d}.png"), img)
                 if m == which and t in animated:
                     anim_panels.append(_shrink(img))
-        write_animation(tmp / f"saliency.{animation}", anim_panels, fps=5.0)
+        write_animation(w.path(f"saliency.{animation}"), anim_panels, fps=5.0)
         del anim_panels
-        (tmp / "frames.json").write_text(json.dumps({
-            "frames": list(run.frames), "models": run.models, "default_map": which,
-            "maps": {m: f"{folder}/{{frame:06d}}.png" for m, folder in maps.items()}}, indent=1))
-        comp = pd.concat([r.completeness_table() for r in run.results.values()], ignore_index=True)
-        comp.to_csv(tmp / "completeness.csv", index=False)
+        w.json("frames.json", {"frames": list(run.frames), "models": run.models, "default_map": which,
+                               "maps": {m: f"{folder}/{{frame:06d}}.png" for m, folder in maps.items()}})
+        w.table("completeness.csv", pd.concat([r.completeness_table() for r in run.results.values()], ignore_index=True))
         moving_origin = ""
         if segmentation is not None:
             per_frame = pd.concat([moving_share(r, segmentation.moving) for r in run.results.values()],
                                   ignore_index=True)
-            per_frame.to_csv(tmp / "moving_share.csv", index=False)
-            moving_summary(per_frame).to_csv(tmp / "moving_share_summary.csv", index=False)
-            from avo_xai.analyses.moving import moving_differences
-
-            moving_differences(per_frame).to_csv(tmp / "moving_share_differences.csv", index=False)
+            w.table("moving_share.csv", per_frame)
+            w.table("moving_share_summary.csv", moving_summary(per_frame))
+            w.table("moving_share_differences.csv", moving_differences(per_frame))
             moving_origin = segmentation.moving_origin
         timings = {n: {"seconds": round(s, 2), "seconds_per_frame": round(s / max(len(run.frames), 1), 3),
                        "context_seconds": round(run.results[n].context_seconds, 2)} for n, s in run.seconds.items()}
-        params = {"seq": run.sequence.seq, "frames": f"{run.frames.start}:{run.frames.stop}",
-                  "camera": run.sequence.camera, "map": which, "clip_percentile": CLIP_PERCENTILE,
-                  "clip_value": clips[which], **run.settings.to_dict()}
-        extra = {"timings": timings, "cache_hits": run.cache_hits, "computed_frames": run.computed,
-                 "moving_origin": moving_origin, "models": run.models,
-                 "methods": sorted({r.method for r in run.results.values()}),
-                 "runner": run.runner, "wall_seconds": round(run.wall_seconds, 2),
-                 "context": run.contexts, "shards": run.shards}
-        extra.update(prediction_extras(run, tmp, table))
-        manifest = build_manifest("saliency", params,
-                                  checkpoints={n: checkpoint_record(c) for n, c in run.checkpoints.items()},
-                                  data={"source": source.label, "root": str(source.root),
-                                        "native_size": list(run.sequence.image_size)},
-                                  extra=extra)
-        write_manifest(tmp, manifest)
+        w.extra(timings=timings, cache_hits=run.cache_hits, computed_frames=run.computed, moving_origin=moving_origin,
+                models=run.models, methods=sorted({r.method for r in run.results.values()}), runner=run.runner,
+                wall_seconds=round(run.wall_seconds, 2), context=run.contexts, shards=run.shards)
+        extras = prediction_extras(run, w.folder, table_)
+        if run.looks is not None:
+            w.table("input_dependence.csv", run.looks)
+            extras["banners"] = flag_sentences(run.looks) + extras["banners"]
+        w.extra(**extras)
         if trust is not None:
             from avo_xai.analyses.trust import write_trust
 
-            write_trust(trust, tmp / "trust", source)
-        render_report(tmp / "report.html", f"Saliency: sequence {run.sequence.seq}, frames "
-                      f"{run.frames.start}:{run.frames.stop}", sections(tmp),
-                      subtitle=f"{', '.join(run.models)} on {source.label}")
+            write_trust(trust, w.folder / "trust", source)
     return Path(out)
 
 
@@ -346,7 +413,7 @@ def prediction(run: SaliencyRun):
     table for all models, from the estimates the shards returned."""
     import pandas as pd
 
-    from avo_xai.analyses.prediction import prediction_table
+    from avo_xai.evaluation.prediction import prediction_table
 
     parts = [prediction_table(run.xi[name], run.sequence, run.frames, name) for name in run.models
              if run.xi.get(name)]
@@ -357,7 +424,7 @@ def prediction_extras(run: SaliencyRun, folder: Path, table) -> dict:
     """What the prediction beside the explanation adds to a result: ``prediction.csv`` (the
     models' estimates against the ground truth) and banners for models used on data unlike
     their training data."""
-    from avo_xai.analyses.prediction import out_of_distribution
+    from avo_xai.evaluation.prediction import out_of_distribution
 
     if table is None:
         return {"banners": []}

@@ -10,7 +10,7 @@ first so that the common kinds do not take their frames):
   in frame t. Long sequences are sampled every ``stride`` frames, then the best samples'
   neighbours are read too. Missing when no frame reaches :data:`MIN_SATURATED_SHARE`.
 - ``turning``: the largest |yaw rate| of the ground truth (degrees a frame about the camera's
-  vertical axis, see :mod:`avo_xai.analyses.prediction`). Missing without ground truth or
+  vertical axis, see :mod:`avo_xai.evaluation.prediction`). Missing without ground truth or
   when no frame turns by :data:`MIN_TURN_DEG`.
 - ``straight``: among frames at least :data:`STRAIGHT_SPEED_SHARE` of the sequence's fast speed
   (90th percentile), the smallest largest |yaw rate| over +-:data:`STRAIGHT_WINDOW` frames.
@@ -40,8 +40,13 @@ import numpy as np
 import pandas as pd
 
 from avo_xai._progress import tqdm
-from avo_xai.analyses.prediction import out_of_distribution, panel_caption, prediction_table, yaw_deg
+from avo_xai.evaluation.prediction import out_of_distribution, panel_caption, prediction_table, yaw_deg
 from avo_xai.errors import AvoXaiError
+from avo_xai.report.folder import Layout, ResultFolder
+from avo_xai.report.html import Figure, Section, table
+from avo_xai.report.writer import ResultWriter
+from avo_xai.results import ResultKind, register_kind
+from avo_xai.viz.plots import image_sheet
 
 SCENARIOS = ("saturation", "turning", "straight", "moving_1", "moving_2", "moving_3")
 TITLES = {"saturation": "Saturation", "turning": "Turning", "straight": "Straight movement",
@@ -304,11 +309,11 @@ def run_scenarios(models: dict[str, tuple[Any, Any]], sequence, scenarios: list[
     or card)), with the recurrent context from frame 0 computed once per model."""
     import torch
 
-    from avo_xai.attribution.engine import IGSettings, SequenceExplainer, completeness_warning
+    from avo_xai.attribution.engine import AttributionSettings, SequenceExplainer, completeness_warning
     from avo_xai.attribution.result import AttributionResult
     from avo_xai.inference.frames import FrameStack
 
-    settings = settings or IGSettings()
+    settings = settings or AttributionSettings()
     chosen = sorted({s.frame for s in scenarios if s.found})
     if not chosen:
         raise AvoXaiError(f"no scenario was found in sequence {sequence.seq}: "
@@ -374,54 +379,76 @@ def sheet_columns(run: ScenarioRun, which: str = "combined") -> list:
     return cols
 
 
+# -- the result folder ------------------------------------------------------------------------------
+def report_figures(folder: ResultFolder) -> list[tuple[str, object]]:
+    return [("scenario_sheet", image_sheet([("", folder.image(folder / "scenarios.png"))], width_in=12.0))]
+
+
+def report_sections(folder: ResultFolder, layout: Layout) -> list[Section]:
+    """The report sections of a scenarios result folder, from its files alone."""
+    p = folder.parameters("seq", "dpi")
+    scen = folder.csv("scenarios.csv")
+    summary = folder.csv("prediction_summary.csv", required=False)
+    missing = [f"{r['kind']}: not found ({r['reason']})" for _, r in scen.iterrows() if pd.isna(r["frame"])]
+    banners = folder.banners()
+    shown = scen[[c for c in scen.columns if c in ("kind", "frame", "score", "reason")
+                  or c.endswith(("_speed_error_m", "_yaw_error_deg"))]]
+    errors = folder / "errors.png"
+    return [
+        Section(f"Scenarios: sequence {p['seq']}", banners=banners, notes=missing, text=[
+            "The six kinds of the paper's attribution figure, found from the ground-truth motion, the exposure and "
+            "the moving-object masks; red is |attribution|, on one colour scale over every panel. Each overlay is "
+            "captioned with the model's estimate, the ground truth and the error of that frame (speed in m a frame, "
+            "yaw rate in deg a frame, positive to the right)."],
+            figures=[Figure(folder.png_uri(folder / "scenarios.png", 1800),
+                            f"sequence {p['seq']}: the scenario sheet (scenarios.png at {p['dpi']} dpi)")],
+            tables=[table(shown, "scenarios (score: saturated share, yaw rate, largest |yaw rate| over the window or "
+                                 "moving-object area share)", index=False)]),
+        Section("The prediction beside its explanation", text=[
+            "Where the estimate is wrong, the map explains a wrong pose: the models' per-frame speed against the "
+            "ground truth and their errors, frames 1 through the last scenario frame (dotted: the scenario frames)."],
+            figures=[Figure(folder.png_uri(errors), "per-frame speed and errors")] if errors.is_file() else [],
+            tables=[table(summary, "per model", index=False)] if summary is not None else []),
+        folder.provenance(),
+    ]
+
+
+KIND = register_kind(ResultKind(name="scenarios", sections=report_sections, figures=report_figures, figure_files=False,
+                                title=lambda m: f"Scenarios: sequence {m['parameters']['seq']}"))
+
+
 def write_scenarios(run: ScenarioRun, out, source, which: str = "combined", dpi: int = 300) -> Path:
     """The scenarios result folder: scenarios.csv, predictions.csv, prediction_summary.csv, the
     sheet as scenarios.png (``dpi``), the error timeline, each model's attributions, manifest
-    and a self-contained report.html."""
-    from avo_xai._fs import atomic_dir
-    from avo_xai.analyses.prediction import prediction_summary
-    from avo_xai.report.html import figure_to_png, render_report
-    from avo_xai.results import build_manifest, checkpoint_record, write_manifest
+    and a self-contained report.html (rebuilt from the folder alone, as report --from does)."""
+    from avo_xai.evaluation.prediction import prediction_summary
+    from avo_xai.report.html import figure_to_png
     from avo_xai.viz.prediction_plot import error_timeline
     from avo_xai.viz.scenario_sheet import scenario_sheet
 
     seq = run.sequence.seq
-    with atomic_dir(out) as tmp:
+    s = run.settings
+    params = {"seq": seq, "frames": f"{run.frames.start}:{run.frames.stop}", "camera": run.sequence.camera,
+              "min_gap": run.min_gap, "map": which, "clip_percentile": CLIP_PERCENTILE, "dpi": dpi, **s.to_dict()}
+    with ResultWriter(KIND, out, params, checkpoints=run.checkpoints,
+                      subtitle=f"{', '.join(run.models)} on {run.data_label or source.label}",
+                      data={"source": source.label, "root": str(source.root),
+                            "native_size": list(run.sequence.image_size)}) as w:
         for name, res in run.results.items():
-            res.save(tmp / "attributions" / name)
-        scen = run.table()
-        scen.to_csv(tmp / "scenarios.csv", index=False)
-        run.predictions.to_csv(tmp / "predictions.csv", index=False)
-        summary = prediction_summary(run.predictions)
-        summary.to_csv(tmp / "prediction_summary.csv", index=False)
-        subtitle = f"{', '.join(run.models)} on {run.data_label or source.label}"
-        s = run.settings
+            res.save(w.path(f"attributions/{name}"))
+        w.table("scenarios.csv", run.table())
+        w.table("predictions.csv", run.predictions)
+        w.table("prediction_summary.csv", prediction_summary(run.predictions))
         fig = scenario_sheet(sheet_columns(run, which), run.models,
                              title=f"Sequence {seq}: {s.target_name} by {run.results[run.models[0]].method}, "
                                    f"{s.baseline_name} baseline, one colour scale (p{CLIP_PERCENTILE:g})")
-        sheet_png = figure_to_png(fig, dpi=dpi)
-        (tmp / "scenarios.png").write_bytes(sheet_png)
+        w.path("scenarios.png").write_bytes(figure_to_png(fig, dpi=dpi))
         marks = [x.frame for x in run.scenarios if x.found]
         timeline = error_timeline(run.predictions, marks=marks, title=f"sequence {seq}, frames 1:{max(marks) + 1}")
-        timeline_png = figure_to_png(timeline, dpi=110)
-        (tmp / "errors.png").write_bytes(timeline_png)
-        params = {"seq": seq, "frames": f"{run.frames.start}:{run.frames.stop}", "camera": run.sequence.camera,
-                  "min_gap": run.min_gap, "map": which, "clip_percentile": CLIP_PERCENTILE, "dpi": dpi,
-                  **s.to_dict()}
-        manifest = build_manifest("scenarios", params,
-                                  checkpoints={n: checkpoint_record(c) for n, c in run.checkpoints.items()},
-                                  data={"source": source.label, "root": str(source.root),
-                                        "native_size": list(run.sequence.image_size)},
-                                  extra={"models": run.models, "banners": list(run.banners.values()),
-                                         "scenarios": [{"kind": x.kind, "frame": x.frame, "reason": x.reason}
-                                                       for x in run.scenarios],
-                                         "timings": {n: round(v, 2) for n, v in run.seconds.items()},
-                                         "cache_hits": run.cache_hits})
-        write_manifest(tmp, manifest)
-        # the report is rebuilt from the folder alone, as `avo-xai report --from` does
-        from avo_xai.report.sections import sections
-
-        render_report(tmp / "report.html", f"Scenarios: sequence {seq}", sections(tmp), subtitle=subtitle)
+        w.path("errors.png").write_bytes(figure_to_png(timeline, dpi=110))
+        w.extra(models=run.models, banners=list(run.banners.values()),
+                scenarios=[{"kind": x.kind, "frame": x.frame, "reason": x.reason} for x in run.scenarios],
+                timings={n: round(v, 2) for n, v in run.seconds.items()}, cache_hits=run.cache_hits)
     return Path(out)
 
 

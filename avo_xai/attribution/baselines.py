@@ -1,5 +1,6 @@
-"""IG baselines. Image baselines are computed per frame in the network's input space (RGB in
-[0, 1] minus 0.5); motion baselines replace the whole pair by another frame of the sequence.
+"""Baselines, images in [0, 1] like every input of an explanation (each model's ``preprocess``
+maps them to its network input). Image baselines are computed per frame; motion baselines
+replace the whole pair by another frame of the sequence.
 
 black: all pixels 0; blur: a strong Gaussian blur of the frame (structure removed, colour kept);
 mean: the frame's mean colour; noise: uniform noise, seeded by frame so reruns agree.
@@ -24,20 +25,20 @@ BASELINES = IMAGE_BASELINES + ("static",)  # and frame-K (FrameBaseline)
 BLUR_SIGMA_PER_WIDTH = 1.0 / 20.0  # sigma = width / 20 pixels
 
 
-def make_baseline(name: str, frame: torch.Tensor, seed: int = 0) -> torch.Tensor:
-    """Baseline for one normalised frame (1, 3, H, W)."""
+def make_baseline(name: str, image: torch.Tensor, seed: int = 0) -> torch.Tensor:
+    """Baseline of one image (1, 3, H, W) in [0, 1], in the same space."""
     if name == "black":
-        return torch.full_like(frame, -0.5)
+        return torch.zeros_like(image)
     if name == "mean":
-        return frame.mean(dim=(2, 3), keepdim=True).expand_as(frame).clone()
+        return image.mean(dim=(2, 3), keepdim=True).expand_as(image).clone()
     if name == "blur":
-        img = frame[0].permute(1, 2, 0).detach().cpu().numpy().astype(np.float32)
-        sigma = max(1.0, frame.shape[-1] * BLUR_SIGMA_PER_WIDTH)
+        img = image[0].permute(1, 2, 0).detach().cpu().numpy().astype(np.float32)
+        sigma = max(1.0, image.shape[-1] * BLUR_SIGMA_PER_WIDTH)
         out = cv2.GaussianBlur(img, (0, 0), sigmaX=sigma, sigmaY=sigma, borderType=cv2.BORDER_REFLECT)
-        return torch.from_numpy(out).permute(2, 0, 1)[None].to(frame)
+        return torch.from_numpy(out).permute(2, 0, 1)[None].to(image)
     if name == "noise":
         g = torch.Generator().manual_seed(int(seed))
-        return (torch.rand(frame.shape, generator=g) - 0.5).to(frame)
+        return torch.rand(image.shape, generator=g).to(image)
     raise AvoXaiError(f"unknown baseline {name!r}; choose one of {_CHOICES}")
 
 
@@ -84,6 +85,21 @@ def parse_baseline(text: str):
     raise AvoXaiError(f"unknown baseline {text!r}; choose one of {_CHOICES}")
 
 
+@dataclass(frozen=True)
+class PairBaseline:
+    """A baseline that gives both images of frame t from the sequence: ``fn(stack, t) ->
+    (base_prev, base_cur)``, (1, 3, H, W) images in [0, 1] (a user's own motion baseline)."""
+
+    fn: object
+    name: str = "custom"
+
+    def pair_images(self, stack, t: int) -> tuple[torch.Tensor, torch.Tensor]:
+        out = self.fn(stack, t)
+        if not (isinstance(out, tuple | list) and len(out) == 2):
+            raise AvoXaiError(f"the baseline {self.name!r} must return (base_prev, base_cur), got {type(out).__name__}")
+        return tuple(torch.as_tensor(b)[None] if torch.as_tensor(b).ndim == 3 else torch.as_tensor(b) for b in out)
+
+
 def is_pair_baseline(baseline) -> bool:
     """Whether ``baseline`` replaces the whole pair from the sequence (a motion baseline)."""
     return callable(getattr(baseline, "pair_images", None))
@@ -99,7 +115,7 @@ def baseline_images(baseline, stack, t: int, seed: int = 0) -> tuple[torch.Tenso
     fn = resolve_baseline(baseline)
     images = stack.images(t - 1 - stack.frames.start, t + 1 - stack.frames.start)
     s = seed * 1000003 + 2 * t
-    return fn(images[0:1] - 0.5, s) + 0.5, fn(images[1:2] - 0.5, s + 1) + 0.5
+    return fn(images[0:1], s), fn(images[1:2], s + 1)
 
 
 def baseline_name(baseline) -> str | None:
@@ -108,8 +124,8 @@ def baseline_name(baseline) -> str | None:
 
 
 def resolve_baseline(baseline):
-    """A baseline name (the CLI's), a tensor like the frame, or a callable ``(frame, seed) ->
-    tensor`` (the API's) -> a callable ``(frame, seed) -> tensor``."""
+    """A baseline name (the CLI's), a tensor like the image, or a callable ``(image, seed) ->
+    image`` (the API's; images in [0, 1]) -> a callable ``(image, seed) -> image``."""
     if isinstance(baseline, str):
         if baseline not in IMAGE_BASELINES:
             parse_baseline(baseline)  # a motion baseline is not per image, or an unknown name

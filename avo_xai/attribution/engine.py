@@ -1,15 +1,16 @@
-"""Integrated gradients for recurrent VO networks, on captum.
+"""The attribution engine: one model's explanation of every frame of a range, on captum.
 
-captum integrates; this module supplies the explained function (pair (t-1, t) -> target(xi_t)
-with the recurrent state before t held fixed), its inputs (both frames, attributed separately),
-baselines and targets. The state travels batch-first through captum's step expansion.
+captum integrates (or perturbs); this module supplies the explained function of each frame
+(:class:`~avo_xai.attribution.explained.ExplainedFunction`: the pair (t-1, t) with the
+recurrent state before t held fixed), its inputs (both frames, images in [0, 1], attributed
+separately), baselines in the same space, the cache and the tolerance loop.
 
-Any :class:`~avo_xai.models.protocol.VOModel` is explained through the generic path
-(``_generic``). The project's own networks take a faster one with the same results: a frozen
-copy laid out for input gradients (``_frozen``: BatchNorm folded, channels_last, the path
-integrated after the affine first convolution, LSTM cells without weight gradients). Both use
-a memory-bounded internal batch of IG steps, and freed memory stays in the process while they
-run (``_heap``: no page faults on every step's activations).
+A model that offers a frozen step (the ``frozen_step`` capability: avo-xai's own networks) is
+integrated on it, faster and with the same results: BatchNorm folded, channels_last, the path
+integrated after the affine first convolution, the LSTM cells without weight gradients. Every
+other model, and every method but IG, goes through the explained function directly. Both use a
+memory-bounded internal batch of IG steps, and freed memory stays in the process while they run
+(``_heap``: no page faults on every step's activations).
 """
 
 from __future__ import annotations
@@ -24,8 +25,6 @@ import torch
 from captum.attr import IntegratedGradients
 
 from avo_xai._progress import tqdm
-from avo_xai.attribution._frozen import FrozenStep
-from avo_xai.attribution._generic import GenericStep
 from avo_xai.attribution._heap import retained_heap
 from avo_xai.attribution.baselines import (
     IMAGE_BASELINES,
@@ -33,6 +32,15 @@ from avo_xai.attribution.baselines import (
     is_pair_baseline,
     parse_baseline,
     resolve_baseline,
+)
+from avo_xai.attribution.explained import (
+    ExplainedFunction,
+    check_frames,
+    completeness_warning,
+    divisor_at_most,
+    memory_budget,
+    step_bytes,
+    steps_per_batch,
 )
 from avo_xai.attribution.methods import (
     FrameProblem,
@@ -46,23 +54,18 @@ from avo_xai.attribution.targets import resolve_target, target_name
 from avo_xai.errors import AvoXaiError, NumericalError
 from avo_xai.inference.frames import FrameStack
 from avo_xai.inference.recurrent import RecurrentContext, run_context
+from avo_xai.models.capabilities import frozen_step
 from avo_xai.models.protocol import VOModel, device_of, state_to
-from avo_xai.models.vonet import VONet
-
-MEMORY_BUDGET_BYTES = 1.25 * 2**30  # activations of one internal batch
-# On CPUs a few IG steps a batch beat larger ones: the activations of bigger batches fall out of
-# cache (benchmarks/ig_bench.py; figures in the README's performance section).
-CPU_MAX_BATCH = 5
 
 
 @dataclass(frozen=True)
-class IGSettings:
-    """What IG explains and how. ``target``: a name (:data:`~avo_xai.attribution.targets.TARGETS`)
+class AttributionSettings:
+    """What an attribution explains and how (every method; ``steps``, ``tolerance`` and
+    ``max_steps`` are IG's). ``target``: a name (:data:`~avo_xai.attribution.targets.TARGETS`)
     or a callable ``(xi (B, 6), T_star) -> (B,)``; ``baseline``: a name
     (:data:`~avo_xai.attribution.baselines.BASELINES`, or ``frame-K``), a motion baseline
-    (:class:`~avo_xai.attribution.baselines.FrameBaseline`), a tensor like the frame (network
-    input space of the project's models: RGB in [0, 1] minus 0.5) or a callable ``(frame, seed)
-    -> tensor``. Callables are named by their ``name`` attribute in results and cache keys; one
+    (:class:`~avo_xai.attribution.baselines.FrameBaseline`), a tensor like the frame or a callable
+    ``(image, seed) -> image``, images in [0, 1] as every input of an explanation. Callables are named by their ``name`` attribute in results and cache keys; one
     without a name is never cached. ``tolerance``: the steps double until both the completeness
     error and the quadrature error (the result against the one of half the steps) are at most
     this, or ``max_steps`` is reached."""
@@ -101,33 +104,6 @@ class IGSettings:
         return baseline_name(self.baseline)
 
 
-def activation_bytes_per_sample(step: FrozenStep, size: tuple[int, int], device=None) -> int:
-    """Rough bytes kept for backward per IG step: outputs of every layer after the stem, x2."""
-    with torch.no_grad():
-        z = step.stem_output(torch.zeros(1, 6, *size, device=device))
-        total = z.numel()
-        x = z.permute(0, 3, 1, 2)
-        for conv in step.convs:
-            x = conv(x)
-            total += x.numel()
-    return 2 * 4 * total
-
-
-def _divisor_at_most(n: int, k: int) -> int:
-    """Largest divisor of n that is <= k (equal chunks: one compiled shape)."""
-    k = max(1, min(n, k))
-    return max(d for d in range(1, k + 1) if n % d == 0)
-
-
-def memory_budget(device: torch.device) -> float:
-    """Bytes one internal batch of IG steps may hold: a fixed share of the CPU's memory, or
-    half of what the GPU has free."""
-    if device.type == "cuda":
-        free, _total = torch.cuda.mem_get_info(device)
-        return 0.5 * free
-    return MEMORY_BUDGET_BYTES
-
-
 def _resolve_any_baseline(baseline):
     """(per-image callable or None, motion baseline or None)."""
     if isinstance(baseline, str) and baseline not in IMAGE_BASELINES:
@@ -141,15 +117,15 @@ class SequenceExplainer:
     """Attributions of one model over frames of one sequence, by one method (IG by default).
 
     ``model`` is any :class:`~avo_xai.models.protocol.VOModel` on any device; ``checkpoint`` is
-    what results record of it (a :class:`~avo_xai.models.checkpoint.Checkpoint` or a
+    what results record of it (a :class:`~avo_xai.models.vonet.checkpoint.Checkpoint` or a
     :class:`~avo_xai.models.protocol.ModelCard`: sha256, architecture, input size, target
     covariance). ``method``: a name of :data:`~avo_xai.attribution.methods.METHODS` or a method
-    object. For IG a :class:`VONet` takes the frozen fast path, every other model the generic
-    one; other methods run on the generic explained function. ``labels(frame, size)``: the
-    segmentation ids of a frame, for methods that ablate categories.
+    object. IG runs on the model's frozen step where it offers one, every other model and
+    method on the explained function. ``labels(frame, size)``: the segmentation ids of a frame,
+    for methods that ablate categories.
     """
 
-    def __init__(self, model: VOModel, checkpoint, settings: IGSettings = IGSettings(),
+    def __init__(self, model: VOModel, checkpoint, settings: AttributionSettings = AttributionSettings(),
                  name: str | None = None, method="ig", labels: Callable | None = None) -> None:
         self.model = model.eval()
         self.ckpt = checkpoint
@@ -164,30 +140,28 @@ class SequenceExplainer:
         self.labels = labels
         self.is_ig = isinstance(self.method, IntegratedGradientsMethod)
         self._extras: dict = {}
-        self.fast = isinstance(model, VONet) and self.is_ig
+        step = frozen_step(self.model) if self.is_ig else None
+        self.fast = step is not None
         self.compiled = False
-        budget = memory_budget(self.device)
+        h, w = model.input_size
         if self.fast:
-            self.step = FrozenStep(self.model)
+            self.step = step
             self._features: Callable = self.step.features_from_stem
             if settings.compile:
                 self._features = torch.compile(self.step.features_from_stem, dynamic=False)
                 self.compiled = True
-            per_sample = activation_bytes_per_sample(self.step, tuple(checkpoint.input_size), self.device)
+            per_step = self.step.bytes_per_sample((h, w), self.device)
             # the path is integrated in the output space of the affine first convolution (the same
             # straight line as in input space); captum returns the integrated gradient there, and
             # attribute_frame pulls it back to the pixels and multiplies by (input - baseline)
             self._ig = IntegratedGradients(self._forward, multiply_by_inputs=False)
         else:
-            self.generic = GenericStep(self.model, self.target)
-            h, w = model.input_size
             probe = torch.zeros(1, 3, h, w, device=self.device)
-            per_sample = self.generic.bytes_per_step(probe, probe, model.initial_state(1, probe))
-        self.auto_batch = max(1, int(budget // max(per_sample, 1)))
-        if self.device.type == "cpu":
-            self.auto_batch = min(self.auto_batch, CPU_MAX_BATCH)
+            pair = torch.cat([self.model.preprocess(probe)] * 2, dim=1)
+            per_step = step_bytes(self.model, pair, self.model.initial_state(1, pair))
+        self.auto_batch = steps_per_batch(per_step, self.device)
 
-    # -- the frozen path (VONet) -----------------------------------------------------------------
+    # -- the frozen path -------------------------------------------------------------------------
     def _forward(self, z, h, c, T_star, features: Callable | None = None):
         out = self.step.lstm_step((features or self._features)(z), h, c)  # checks the state layout
         return self.target(self.step.decode(out), T_star)
@@ -197,14 +171,19 @@ class SequenceExplainer:
         with torch.no_grad():
             return self._forward(z, state[0], state[1], T_star, features=self.step.features_from_stem)
 
+    def _stem(self, prev, cur) -> tuple[torch.Tensor, torch.Tensor]:
+        """The pair in the network's input space and its stem output (the frozen path)."""
+        pair = torch.cat([self.model.preprocess(prev), self.model.preprocess(cur)], dim=1)
+        return pair, self.step.stem_output(pair)
+
     # -- both paths ------------------------------------------------------------------------------
+    def function(self, state, T_star=None, reference=None) -> ExplainedFunction:
+        """The explained function of a frame whose state before the step is ``state``."""
+        return ExplainedFunction(self.model, self.target, state=state, reference=reference, t_star=T_star)
+
     def _inputs(self, stack: FrameStack, t: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """Frames t-1 and t, (1, 3, H, W) each, in the space attributions are taken in: the
-        network input for the frozen path, RGB in [0, 1] for the generic one."""
+        """Frames t-1 and t, (1, 3, H, W) each, images in [0, 1] (every path, every method)."""
         k = t - stack.frames.start
-        if self.fast:
-            pair = stack.pairs(k, k + 1).to(self.device)
-            return pair[:, :3].contiguous(), pair[:, 3:].contiguous()
         images = stack.images(k - 1, k + 1).to(self.device)
         return images[0:1], images[1:2]
 
@@ -213,52 +192,44 @@ class SequenceExplainer:
             raise AvoXaiError(f"baseline {self.pair_baseline.name} replaces the whole pair from the sequence; "
                               "pass baselines= to attribute_frame, or use explain()")
         seed = self.settings.seed * 1000003 + 2 * frame
-        if self.fast:
-            return self.baseline(prev, seed), self.baseline(cur, seed + 1)
-        # baselines are defined in the FlowNet input space (RGB minus 0.5); the generic path
-        # attributes w.r.t. RGB in [0, 1]
-        return self.baseline(prev - 0.5, seed) + 0.5, self.baseline(cur - 0.5, seed + 1) + 0.5
+        return self.baseline(prev, seed), self.baseline(cur, seed + 1)
 
     def explained_function(self, prev, cur, state, T_star=None, reference=None) -> torch.Tensor:
-        """F(x) for one frame (what IG integrates), for checks and notebooks; ``prev`` and
-        ``cur`` as :meth:`attribute_frame` takes them."""
+        """F(x) for one frame (what IG integrates), for checks and notebooks; images in [0, 1]."""
         if self.fast:
-            return self._value(self.step.stem_output(torch.cat([prev, cur], dim=1)), state, T_star)
-        return torch.tensor(self.generic.value(prev, cur, state, reference, T_star))
+            return self._value(self._stem(prev, cur)[1], state, T_star)
+        return torch.tensor(self.function(state, T_star, reference).value(prev, cur))
 
     def pair_baselines(self, stack: FrameStack, t: int) -> tuple[torch.Tensor, torch.Tensor] | None:
-        """A motion baseline's two images for frame t in this engine's attribution space, or
-        None for per-image baselines (computed from the frames themselves)."""
+        """A motion baseline's two images for frame t (in [0, 1]), or None for per-image
+        baselines (computed from the frames themselves)."""
         if self.pair_baseline is None:
             return None
         bp, bc = self.pair_baseline.pair_images(stack, t)
-        if self.fast:  # the frozen path works in the network input space
-            bp, bc = self.model.preprocess(bp), self.model.preprocess(bc)
         return bp.to(self.device), bc.to(self.device)
 
     def attribute_frame(self, prev: torch.Tensor, cur: torch.Tensor, state, frame: int,
                         T_star: torch.Tensor | None = None, steps: int | None = None,
                         reference: torch.Tensor | None = None, baselines=None) -> FrameAttribution:
-        """One frame: inputs (1, 3, H, W) each (network input for the project's models under IG,
-        RGB in [0, 1] otherwise), the state before the step batch-first; ``baselines``: both
-        baseline images in the same space (default: the settings' per-image baseline)."""
+        """One frame: images (1, 3, H, W) in [0, 1], the state before the step batch-first;
+        ``baselines``: both baseline images in the same space (default: the settings' per-image
+        baseline)."""
         with retained_heap():  # no page faults on every step's activations
             if not self.is_ig:
                 return self._attribute_method(prev, cur, state, frame, T_star, reference, baselines)
             return self._attribute_frame(prev, cur, state, frame, T_star, steps, reference, baselines)
 
     def _attribute_method(self, prev, cur, state, frame, T_star, reference, baselines) -> FrameAttribution:
-        """Any method of :mod:`~avo_xai.attribution.methods` on the generic explained function."""
+        """Any method of :mod:`~avo_xai.attribution.methods` on the explained function."""
         t0 = time.perf_counter()
         bp, bc = baselines if baselines is not None else self._baselines(prev, cur, frame)
-        f_x = self.generic.value(prev, cur, state, reference, T_star)
-        f_b = self.generic.value(bp, bc, state, reference, T_star)
+        fn = self.function(state, T_star, reference)
+        f_x, f_b = fn.value(prev, cur), fn.value(bp, bc)
         labels = None
         if self.labels is not None:
             size = tuple(prev.shape[-2:])
             labels = (np.asarray(self.labels(frame - 1, size)), np.asarray(self.labels(frame, size)))
-        problem = FrameProblem(forward=self.generic.forward_for(state), prev=prev, cur=cur, base_prev=bp, base_cur=bc,
-                               args=self.generic.args(state, reference, T_star), frame=frame,
+        problem = FrameProblem(forward=fn, prev=prev, cur=cur, base_prev=bp, base_cur=bc, args=(), frame=frame,
                                seed=self.settings.seed * 1000003 + 2 * frame, model=self.model, steps=self.settings.steps,
                                internal_batch=self.settings.internal_batch or self.auto_batch, labels=labels)
         a_prev, a_cur = self.method(problem)
@@ -275,13 +246,14 @@ class SequenceExplainer:
         result.seconds = time.perf_counter() - t0
         return result
 
-    def _integrate(self, prev, cur, bp, bc, state, reference, T_star, steps, batch, z=None):
+    def _integrate(self, prev, cur, bp, bc, fn, T_star, state, steps, batch, z=None):
         if self.fast:
             z_x, z_b, pair, base = z
             grad_z = self._ig.attribute(z_x, baselines=z_b, additional_forward_args=(state[0], state[1], T_star),
                                         n_steps=steps, method="gausslegendre", internal_batch_size=batch)
             return ((pair - base) * self.step.stem_input_gradient(grad_z, pair.shape))[0]
-        a_prev, a_cur = self.generic.attribute(prev, cur, bp, bc, state, reference, T_star, steps, batch)
+        a_prev, a_cur = IntegratedGradients(fn).attribute((prev, cur), baselines=(bp, bc), n_steps=steps,
+                                                          method="gausslegendre", internal_batch_size=batch)
         return torch.cat([a_prev, a_cur], dim=1)[0]
 
     def _attribute_frame(self, prev, cur, state, frame, T_star, steps, reference, baselines) -> FrameAttribution:
@@ -289,19 +261,19 @@ class SequenceExplainer:
         steps = steps or s.steps
         t0 = time.perf_counter()
         bp, bc = baselines if baselines is not None else self._baselines(prev, cur, frame)
+        fn = None
         if self.fast:
-            pair, base = torch.cat([prev, cur], dim=1), torch.cat([bp, bc], dim=1)
-            z_x, z_b = self.step.stem_output(pair), self.step.stem_output(base)
+            (pair, z_x), (base, z_b) = self._stem(prev, cur), self._stem(bp, bc)
             f_x, f_b = float(self._value(z_x, state, T_star)), float(self._value(z_b, state, T_star))
             z = (z_x, z_b, pair, base)
         else:
-            f_x = self.generic.value(prev, cur, state, reference, T_star)
-            f_b = self.generic.value(bp, bc, state, reference, T_star)
+            fn = self.function(state, T_star, reference)
+            f_x, f_b = fn.value(prev, cur), fn.value(bp, bc)
             z = None
         previous = None
         while True:
-            batch = _divisor_at_most(steps, s.internal_batch or self.auto_batch)
-            attr = self._integrate(prev, cur, bp, bc, state, reference, T_star, steps, batch, z).detach().cpu()
+            batch = divisor_at_most(steps, s.internal_batch or self.auto_batch)
+            attr = self._integrate(prev, cur, bp, bc, fn, T_star, state, steps, batch, z).detach().cpu()
             delta = float(attr.double().sum()) - (f_x - f_b)
             result = FrameAttribution(frame=frame, prev=attr[:3].numpy().astype(np.float32),
                                       cur=attr[3:].numpy().astype(np.float32), f_input=f_x,
@@ -337,7 +309,7 @@ class SequenceExplainer:
         result.frames.extend(self.explain_iter(stack, frames, context, T_star, cache, progress))
         result.seconds = time.perf_counter() - t0
         result.extras = dict(self._extras)
-        message = completeness_warning(self.name, result.frames, s.warn_above)
+        message = completeness_warning(self.name, result.frames, s.warn_above, what=self.method_name)
         if message:
             warnings.warn(message, stacklevel=2)
         return result
@@ -353,19 +325,7 @@ class SequenceExplainer:
                                  signed=bool(getattr(self.method, "signed", True)))
 
     def _check_range(self, stack: FrameStack, frames: range, context, T_star) -> None:
-        if frames.start < 1:
-            raise AvoXaiError("frame 0 has no previous frame to pair with; start the range at 1 or later")
-        if (stack.frames.step != 1 or stack.frames.stop < frames.stop
-                or stack.frames.start > frames.start - 1):
-            raise AvoXaiError("the frame stack must hold consecutive frames from frame 0 through the range "
-                              "(recurrent context); load it with range(0, END)")
-        if stack.frames.start != 0 and (context is None or stack.hash_seed is None):
-            raise AvoXaiError("a frame stack that starts after frame 0 needs the recurrent context at its start "
-                              "and the hash seed of the frames before it (a shard window); load it with "
-                              "range(0, END)")
-        if self.settings.target_name == "loss" and T_star is None:
-            raise AvoXaiError(f"target 'loss' needs ground truth, and sequence {stack.sequence.seq} has none; "
-                              "choose another --target")
+        check_frames(stack, frames, context, needs_ground_truth=self.settings.target_name == "loss" and T_star is None)
 
     def explain_iter(self, stack: FrameStack, frames: range, context: RecurrentContext | None = None,
                      T_star: dict[int, torch.Tensor] | None = None, cache=None,
@@ -392,23 +352,4 @@ class SequenceExplainer:
                 yield fa
 
 
-#: the engine of integrated gradients (the default method of :class:`SequenceExplainer`)
-SequenceIG = SequenceExplainer
-
-
-def completeness_warning(name: str, frames: list[FrameAttribution], warn_above: float) -> str | None:
-    """The warning for frames whose completeness exceeds ``warn_above`` (None if there are none).
-
-    Where F(x) - F(baseline) is near zero the relative error is ill-conditioned, and more steps
-    will not fix it; the message says so rather than send the user after a step count.
-    """
-    bad = [f for f in frames if f.completeness > warn_above]
-    if not bad:
-        return None
-    worst = max(bad, key=lambda f: f.completeness)
-    gap = worst.f_input - worst.f_baseline
-    typical = float(np.median([abs(f.f_input - f.f_baseline) for f in frames]))
-    flat = (f" there the baseline barely changes the output (F(x) - F(baseline) = {gap:.2g}, against a median "
-            f"of {typical:.2g}), so the relative error is ill-conditioned;" if abs(gap) < 0.1 * typical else "")
-    return (f"{name}: IG completeness above {warn_above:.0%} on {len(bad)} of {len(frames)} frames (worst "
-            f"{worst.completeness:.1%} at frame {worst.frame});{flat} raise --steps or pass --tolerance")
+__all__ = ["AttributionSettings", "SequenceExplainer", "completeness_warning", "memory_budget"]

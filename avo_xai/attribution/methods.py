@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 import torch
@@ -31,6 +32,20 @@ from captum.attr import (
 )
 
 from avo_xai.errors import AvoXaiError
+
+
+@runtime_checkable
+class Method(Protocol):
+    """What the engine asks of an attribution method: a ``name`` (results and cache keys), the
+    ``signed``, ``completeness`` and ``pair_map`` properties described in the module, and a call
+    that explains one :class:`FrameProblem` with an attribution per image, (1, 3, H, W) each."""
+
+    name: str
+    signed: bool
+    completeness: bool
+    pair_map: bool
+
+    def __call__(self, problem: FrameProblem) -> tuple[torch.Tensor, torch.Tensor]: ...
 
 
 @dataclass

@@ -26,7 +26,7 @@ import numpy as np
 import torch
 
 from avo_xai.attribution.cache import AttributionCache
-from avo_xai.attribution.engine import IGSettings, SequenceExplainer
+from avo_xai.attribution.engine import AttributionSettings, SequenceExplainer
 from avo_xai.attribution.result import FrameAttribution
 from avo_xai.inference.frames import FrameStack
 from avo_xai.inference.recurrent import run_context
@@ -96,7 +96,7 @@ class ContextPlan:
                 "states_from_cache": self.states_stored if self.mode == "stored" else 0}
 
 
-def lookback(settings: IGSettings) -> int:
+def lookback(settings: AttributionSettings) -> int:
     """How many frames before a shard's first pair its window must hold (motion baselines)."""
     from avo_xai.attribution.baselines import FrameBaseline, parse_baseline
 
@@ -166,23 +166,23 @@ def _numpy_state(state) -> tuple[np.ndarray, ...] | None:
     return None if state is None else tuple(t.detach().cpu().numpy() for t in state_tensors(state))
 
 
-def plan_context(model, ckpt, sequence, shards: list[Shard], settings: IGSettings,
+def plan_context(model, ckpt, sequence, shards: list[Shard], settings: AttributionSettings,
                  cache: AttributionCache | None = None, name: str = "", progress: bool = False) -> ContextPlan:
     """The start of every shard of one model: one forward-only pass over the frames before the
     last shard (read ``CONTEXT_CHUNK`` at a time, never all at once), keeping the state at each
     shard's window and at every chunk end; states found in the cache are not recomputed."""
     from avo_xai._progress import tqdm
-    from avo_xai.models.vonet import VONet
+    from avo_xai.models.capabilities import has_batched_context
 
     t0 = time.perf_counter()
     back = lookback(settings)
     windows = sorted({max(0, s.start - 1 - back) for s in shards})
-    if not isinstance(model, VONet):
+    if not has_batched_context(model):
         return ContextPlan(name, {s.start: ShardStart(0) for s in shards}, "sequence-start",
                            time.perf_counter() - t0)
     size = tuple(ckpt.input_size)
     like = torch.zeros(1, device=next(model.parameters()).device)
-    store = _StateStore(cache, ckpt, size, [tuple(t.shape) for t in model.zero_state(1, like)])
+    store = _StateStore(cache, ckpt, size, [tuple(t.shape) for t in state_tensors(model.initial_state(1, like))])
     # chunk ends: every window (the state before its first pair) and every CONTEXT_CHUNK frames
     last = windows[-1]
     ends = sorted(set(windows) | set(range(CONTEXT_CHUNK, last, CONTEXT_CHUNK)))
@@ -219,6 +219,15 @@ def plan_context(model, ckpt, sequence, shards: list[Shard], settings: IGSetting
                        time.perf_counter() - t0, frames_read=read, states_stored=stored)
 
 
+def context_task(model, ckpt, data_root, camera, seq, shards, settings, cache_root, name):
+    """The shard starts of one model (a runner task, so that on a cluster a GPU worker runs it)."""
+    from avo_xai.data.kitti import KittiOdometry
+
+    sequence = KittiOdometry(data_root).sequence(seq, camera=camera)
+    cache = AttributionCache(cache_root) if cache_root is not None else None
+    return plan_context(model, ckpt, sequence, shards, settings, cache=cache, name=name)
+
+
 # -- the unit of work ------------------------------------------------------------------------------
 @dataclass
 class ShardJob:
@@ -228,7 +237,7 @@ class ShardJob:
     checkpoint: object  # what results record of the model (a Checkpoint without weights, or a card)
     data_root: str
     camera: str | None
-    settings: IGSettings
+    settings: AttributionSettings
     start: ShardStart
     method: object = "ig"
     labels: object = None

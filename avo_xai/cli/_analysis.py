@@ -7,7 +7,7 @@ from avo_xai.errors import AvoXaiError
 
 def load_models(specs: list[str], device=None) -> dict:
     """name -> (model, checkpoint or card) for every ``--models`` entry, on ``device``."""
-    from avo_xai.models.loading import display_name, load_model
+    from avo_xai.models.registry import display_name, load_model
 
     loaded = {}
     for spec in specs:

@@ -3,39 +3,20 @@ before any work (see :func:`avo_xai._fs.check_output_dir`)."""
 
 from __future__ import annotations
 
-import contextlib
 import os
 from pathlib import Path
 
 from avo_xai._fs import check_output_dir, check_output_file
-from avo_xai.errors import AvoXaiError
 
 
 def model_files(models: str | None) -> list[Path]:
-    """The checkpoint files ``--models`` names (zoo names and paths), without loading them;
-    names that do not resolve are left to the loader, which reports them."""
+    """The files ``--models`` names (zoo names and paths), without loading them; names that do
+    not resolve are left to the loader, which reports them."""
     if not models:
         return []
-    from avo_xai.models import zoo
+    from avo_xai.models.registry import model_files as files_of
 
-    out = []
-    for spec in (s.strip() for s in models.split(",")):
-        if spec:
-            if spec in zoo.ZOO:
-                out.append(zoo.WEIGHTS_DIR / zoo.ZOO[spec])
-            elif spec.startswith("deepvo-pytorch:"):
-                from avo_xai.models.deepvo_pytorch import parse_deepvo_pytorch_spec
-
-                with contextlib.suppress(AvoXaiError):
-                    out.append(parse_deepvo_pytorch_spec(spec)[0])
-            elif spec.startswith("python:"):
-                from avo_xai.models.user_module import parse_python_spec
-
-                with contextlib.suppress(AvoXaiError):
-                    out.append(parse_python_spec(spec)[0])
-            else:
-                out.append(Path(spec).expanduser())
-    return out
+    return [p for spec in (s.strip() for s in models.split(",")) if spec for p in files_of(spec)]
 
 
 def data_inputs(kitti_root: str | os.PathLike | None) -> list[Path]:

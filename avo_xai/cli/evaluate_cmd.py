@@ -30,12 +30,12 @@ from avo_xai.cli._common import (
 def evaluate(seqs, models, device, kitti_root, camera, backend, mirror, out) -> None:
     """Trajectories as KITTI pose files, metrics.json, a Table-1 comparison and report.html."""
     from avo_xai.cli._output import check_result_out
-    from avo_xai.evaluation.bundle import write_evaluation
+    from avo_xai.analyses.evaluation import write_evaluation
     from avo_xai.evaluation.evaluate import evaluate_models
     from avo_xai._device import resolve_device
     from avo_xai.cli._analysis import load_models
+    from avo_xai.models.capabilities import exports_onnx
     from avo_xai.models.onnx_cache import cached_onnx
-    from avo_xai.models.vonet import VONet
 
     dev = resolve_device(device)
     check_result_out(out, "evaluate", kitti_root, models)  # before anything runs
@@ -44,8 +44,8 @@ def evaluate(seqs, models, device, kitti_root, camera, backend, mirror, out) -> 
     source = resolve_data(kitti_root, seq_ids)
     if dev.type != "cpu":
         backend = "torch"  # onnxruntime runs here on the CPU only
-    # only avo-xai's own networks export to ONNX; the others run on torch
-    onnx = ({n: cached_onnx(m, c) for n, (m, c) in loaded.items() if isinstance(m, VONet)}
+    # models that export an ONNX step run on onnxruntime; the others on torch
+    onnx = ({n: cached_onnx(m, c) for n, (m, c) in loaded.items() if exports_onnx(m)}
             if backend == "onnxruntime" else None)
     result = evaluate_models(loaded, source.root, seq_ids, backend=backend, onnx_paths=onnx, camera=camera,
                              mirror=mirror)

@@ -39,8 +39,8 @@ def loss(seq, frame_range, models, device, kitti_root, camera, seg_masks, class_
     from avo_xai.cli._analysis import load_models, open_sequence
     from avo_xai.cli._output import check_result_out
     from avo_xai._device import resolve_device
+    from avo_xai.models.capabilities import exports_onnx
     from avo_xai.models.onnx_cache import cached_onnx
-    from avo_xai.models.vonet import VONet
 
     dev = resolve_device(device)
     inputs = (kitti_root, models, seg_masks, class_map)
@@ -62,8 +62,8 @@ def loss(seq, frame_range, models, device, kitti_root, camera, seg_masks, class_
         segmentation = SegmentationSource.for_sequence(sequence, seg_masks, class_map, mask_encoding,
                                                        resize_masks=resize_masks)
         segmentation.require(list(frames))
-    # only avo-xai's own networks export to ONNX; the others run on torch
-    onnx = ({n: cached_onnx(m, c) for n, (m, c) in loaded.items() if isinstance(m, VONet)}
+    # models that export an ONNX step run on onnxruntime; the others on torch
+    onnx = ({n: cached_onnx(m, c) for n, (m, c) in loaded.items() if exports_onnx(m)}
             if backend == "onnxruntime" else None)
     trace = run_loss_trace(loaded, sequence, frames, backend=backend, onnx_paths=onnx, segmentation=segmentation)
     write_loss_trace(trace, out, source)

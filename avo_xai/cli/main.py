@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib
 import os
+import pkgutil
 import sys
 import warnings
 
@@ -14,36 +15,26 @@ import click
 from avo_xai import __version__
 from avo_xai.errors import AvoXaiError
 
-# name -> "module:attribute"; modules are imported only when their command runs, so that
-# `avo-xai --help` does not pay for importing torch.
-COMMANDS: dict[str, str] = {
-    "synth": "avo_xai.cli.synth_cmd:synth",
-    "metrics": "avo_xai.cli.metrics_cmd:metrics",
-    "train": "avo_xai.cli.train_cmd:train",
-    "evaluate": "avo_xai.cli.evaluate_cmd:evaluate",
-    "export": "avo_xai.cli.export_cmd:export",
-    "zoo": "avo_xai.cli.zoo_cmd:zoo",
-    "saliency": "avo_xai.cli.saliency_cmd:saliency",
-    "loss": "avo_xai.cli.loss_cmd:loss",
-    "consistency": "avo_xai.cli.consistency_cmd:consistency",
-    "segment": "avo_xai.cli.segment_cmd:segment",
-    "trust": "avo_xai.cli.trust_cmd:trust",
-    "scenarios": "avo_xai.cli.scenarios_cmd:scenarios",
-    "report": "avo_xai.cli.report_cmd:report",
-    "demo": "avo_xai.cli.demo_cmd:demo",
-}
+def _command_modules() -> dict[str, str]:
+    """Every command of the package: each ``avo_xai/cli/NAME_cmd.py`` defines the click command
+    ``NAME`` (``-`` for ``_`` in the command's name). Command modules import nothing heavy at
+    the top, so listing them for ``--help`` stays fast; a new command is one file here."""
+    import avo_xai.cli
+
+    return {info.name.removesuffix("_cmd").replace("_", "-"): f"avo_xai.cli.{info.name}"
+            for info in pkgutil.iter_modules(avo_xai.cli.__path__) if info.name.endswith("_cmd")}
 
 
 class LazyGroup(click.Group):
-    """A click group that resolves subcommands from :data:`COMMANDS` lazily."""
+    """A click group whose subcommands are the package's command modules, imported on first use."""
 
     def list_commands(self, ctx: click.Context) -> list[str]:
-        return sorted(set(super().list_commands(ctx)) | set(COMMANDS))
+        return sorted(set(super().list_commands(ctx)) | set(_command_modules()))
 
     def get_command(self, ctx: click.Context, name: str) -> click.Command | None:
-        if name in COMMANDS:
-            module_name, attr = COMMANDS[name].split(":")
-            return getattr(importlib.import_module(module_name), attr)
+        modules = _command_modules()
+        if name in modules:
+            return getattr(importlib.import_module(modules[name]), name.replace("-", "_"))
         return super().get_command(ctx, name)
 
 

@@ -16,7 +16,10 @@ import click
 @click.option("--title", default="avo-xai report", show_default=True)
 def report(folders, more, out, fmt, title) -> None:
     """Combine saliency, loss, consistency and evaluate results without recomputing."""
+    from avo_xai.analyses import register_all
     from avo_xai.report.assemble import assemble
+
+    register_all()  # the kinds a report is made of
 
     written = assemble(list(folders) + list(more), out, fmt=fmt, title=title)
     click.echo(f"wrote {written}")

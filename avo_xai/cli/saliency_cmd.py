@@ -61,7 +61,7 @@ def saliency(seq, frame_range, models, device, kitti_root, camera, target, basel
              no_cache, method, workers, ray_address, shard_frames, with_trust, which, animation, out) -> None:
     """Which pixels of both input frames drive each model's pose estimate."""
     from avo_xai._device import resolve_device
-    from avo_xai.attribution.engine import IGSettings
+    from avo_xai.attribution.engine import AttributionSettings
     from avo_xai.cli._analysis import load_models
     from avo_xai.cli._output import check_result_out
 
@@ -69,7 +69,7 @@ def saliency(seq, frame_range, models, device, kitti_root, camera, target, basel
     seqs = parse_seqs(seq)
     if out is not None and len(seqs) == 1:  # before anything runs (the built-in data may need rendering first)
         check_result_out(out, "saliency", kitti_root, models)
-    settings = IGSettings(target=target, baseline=baseline, steps=steps, tolerance=tolerance, max_steps=max_steps)
+    settings = AttributionSettings(target=target, baseline=baseline, steps=steps, tolerance=tolerance, max_steps=max_steps)
     source = resolve_data(kitti_root, seqs)
     runner = open_runner(workers, ray_address, dev)
     try:

@@ -57,7 +57,7 @@ def segment(seq, frame_range, kitti_root, camera, segmenter, segmenter_class_map
     from avo_xai._device import resolve_device
     from avo_xai.cli._output import check_result_out
     from avo_xai.data.kitti import KittiOdometry
-    from avo_xai.data.segmenter import MANIFEST_KIND, HFSegmenter, write_masks
+    from avo_xai.models.segmenter import MANIFEST_KIND, HFSegmenter, write_masks
 
     dev = resolve_device(device)
     inputs = (kitti_root, None, segmenter, segmenter_class_map)
@@ -90,7 +90,7 @@ def masks_from_segmenter(segmenter: str, class_map: str | None, size, device, se
                          seg_masks=None, mask_class_map=None) -> tuple[Path, str]:
     """For ``consistency --segmenter``: the masks of ``frames`` segmented by the model into
     avo-xai's cache (reused while model and frames are unchanged), and where they came from."""
-    from avo_xai.data.segmenter import HFSegmenter, cached_masks
+    from avo_xai.models.segmenter import HFSegmenter, cached_masks
     from avo_xai.errors import AvoXaiError
 
     if seg_masks is not None or mask_class_map is not None:

@@ -40,6 +40,11 @@ from avo_xai.cli._options import ig_options
 @click.option("--road-every", type=click.IntRange(1, 10000), default=5, show_default=True,
               help="ROAD (noisy linear imputation) curves on every N-th frame; plain ones on all.")
 @click.option("--no-memory", is_flag=True, help="Skip the memory attribution.")
+@click.option("--lags", type=click.IntRange(0, 64), default=0, show_default=True, metavar="K",
+              help="Memory by frame: attribute the last K pairs of the window and the state before them "
+                   "jointly (0: off; 8 is a usual choice).")
+@click.option("--checks", default=None, help="Comma-separated trust checks to run (default: all that the options "
+              "ask for): coverage, input_dependence, cascading_randomisation, faithfulness, memory, lags.")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--workers", type=int, default=None, metavar="N",
               help="Check the models in parallel on a local Ray cluster of N worker processes, one task a model "
@@ -49,11 +54,11 @@ from avo_xai.cli._options import ig_options
               help="Result folder (default: runs/trust-SEQ-START-END).")
 def trust(seq, frame_range, models, methods, device, kitti_root, camera, target, baseline, steps, tolerance,
           max_steps, no_cache, sanity_frames, sanity_steps, patch, curve_steps, n_random, road_every, no_memory, seed,
-          workers, ray_address, out) -> None:
+          workers, ray_address, out, lags=0, checks=None) -> None:
     """Trust checks of each model's explanations: trust.csv, curves and report.html."""
     from avo_xai._device import resolve_device
     from avo_xai.analyses.trust import TrustSettings, run_trust, write_trust
-    from avo_xai.attribution.engine import IGSettings
+    from avo_xai.attribution.engine import AttributionSettings
     from avo_xai.attribution.methods import make_method
     from avo_xai.cli._analysis import builtin_segmentation, load_models, open_sequence
     from avo_xai.cli._output import check_result_out
@@ -67,7 +72,7 @@ def trust(seq, frame_range, models, methods, device, kitti_root, camera, target,
     from avo_xai.cli._common import one_seq
 
     seq_id = one_seq(seq, "trust")
-    settings = IGSettings(target=target, baseline=baseline, steps=steps, tolerance=tolerance, max_steps=max_steps,
+    settings = AttributionSettings(target=target, baseline=baseline, steps=steps, tolerance=tolerance, max_steps=max_steps,
                           seed=seed)
     source = resolve_data(kitti_root, [seq_id])
     sequence, frames = open_sequence(source, seq_id, camera, frame_range, target)
@@ -89,7 +94,11 @@ def trust(seq, frame_range, models, methods, device, kitti_root, camera, target,
         labels = segmentation.labels
     ts = TrustSettings(methods=tuple(method_list), sanity=sanity_frames > 0, sanity_frames=sanity_frames,
                        sanity_steps=sanity_steps, patch=patch, curve_steps=curve_steps,
-                       n_random=n_random, road_every=road_every, memory=not no_memory, seed=seed)
+                       n_random=n_random, road_every=road_every, memory=not no_memory, seed=seed, lags=lags,
+                       checks=tuple(split_list(checks, "--checks")) if checks else None)
+    from avo_xai.trust import active_checks
+
+    active_checks(ts)  # unknown check names fail before any work
     from avo_xai.attribution.cache import AttributionCache
 
     cache = None if no_cache else AttributionCache()
@@ -109,15 +118,21 @@ def trust(seq, frame_range, models, methods, device, kitti_root, camera, target,
         parts = []
         for check, metric, label in (("cascading_randomisation", "spearman", "rank corr. at conv1"),
                                      ("deletion", "auc_morf", "deletion AUC morf"),
-                                     ("deletion", "auc_random", "random")):
+                                     ("deletion", "auc_random", "random"),
+                                     ("memory", "memory_share", "memory share (joint)"),
+                                     ("memory", "memory_effect_share", "memory share (by intervention)"),
+                                     ("input_dependence", "static_share", "static pair keeps"),
+                                     ("input_dependence", "black_share", "black pair keeps"),
+                                     ("input_dependence", "reversed_tz_ratio", "reversed tz ratio")):
             v = g[(g["check"] == check) & (g["metric"] == metric)]
             if check == "deletion":
                 v = v[v["stage"] == "plain"]
             if len(v):
                 parts.append(f"{label} {v['value'].iloc[-1]:.3f}")
-        click.echo(f"{model} / {method}: " + ", ".join(parts))
-    for model, mem in result.memory.items():
-        t = mem.table()
-        click.echo(f"{model}: memory share {100 * t['memory_share'].mean():.0f}%, pair share "
-                   f"{100 * t['pair_share'].mean():.0f}% of F(x) - F(baseline)")
+        if parts:
+            click.echo(f"{model} / {method}: " + ", ".join(parts))
+    looks = table[(table["check"] == "input_dependence") & (table["metric"] == "flagged") & (table["value"] == 1.0)]
+    for model in looks["model"]:
+        click.echo(f"warning: {model} does not look: its static or black pair keeps more than 10% of its real "
+                   "translation, so its maps explain a residue (see input_dependence in the report)")
     click.echo(f"wrote {out}/trust.csv and {out}/report.html")

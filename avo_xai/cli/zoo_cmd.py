@@ -22,7 +22,7 @@ def _cards() -> list[dict] | None:
 
     import avo_xai
 
-    weights = Path(avo_xai.__file__).parent / "models" / "weights"
+    weights = Path(avo_xai.__file__).parent / "models" / "vonet" / "weights"
     try:
         rows = json.loads((weights / "cards.json").read_text())["cards"]
     except (OSError, ValueError, KeyError, TypeError, RecursionError):
@@ -45,7 +45,7 @@ def zoo(as_json: bool) -> None:
     """List the shipped models."""
     rows = _cards()
     if rows is None:  # no cards, or weights that are not the ones they describe: read the weights
-        from avo_xai.models import zoo as zoo_lib
+        from avo_xai.models.vonet import zoo as zoo_lib
 
         rows = zoo_lib.entries()
     if as_json:

@@ -200,17 +200,15 @@ def resize_rgb(rgb: np.ndarray, size: tuple[int, int] | None) -> np.ndarray:
     return cv2.resize(rgb, (w, h), interpolation=interpolation)
 
 
-def to_model_input(rgb: np.ndarray, size: tuple[int, int] | None = None) -> np.ndarray:
-    """Turn ``uint8 (H, W, 3)`` RGB into the network input ``float32 (3, h, w)``: scaled to
-    [0, 1], resized to ``size = (h, w)`` in float (see :func:`resize_rgb`), minus 0.5."""
+def to_image(rgb: np.ndarray, size: tuple[int, int] | None = None) -> np.ndarray:
+    """Turn ``uint8 (H, W, 3)`` RGB into ``float32 (3, h, w)`` in [0, 1], resized to ``size =
+    (h, w)`` in float (see :func:`resize_rgb`): what every model's ``preprocess`` takes."""
     rgb = np.asarray(rgb)
     if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:
         raise ValueError(f"expected uint8 (H, W, 3) RGB, got {rgb.dtype} {rgb.shape}")
     # resize in float so that averaging is not rounded back to 8 bit
     scaled = rgb.astype(np.float32) * np.float32(1.0 / 255.0)
-    resized = resize_rgb(scaled, size)
-    chw = np.transpose(resized, (2, 0, 1)) - np.float32(0.5)
-    return np.ascontiguousarray(chw, dtype=np.float32)
+    return np.ascontiguousarray(np.transpose(resize_rgb(scaled, size), (2, 0, 1)), dtype=np.float32)
 
 
 def index_frame_files(folder: Path) -> dict[int, Path]:

@@ -1,4 +1,4 @@
-"""KITTI odometry reader (SPEC section 5).
+"""KITTI odometry reader.
 
 Layout: ``ROOT/sequences/NN/image_{0,1,2,3}/000000.png ...``, ``ROOT/sequences/NN/calib.txt``,
 ``ROOT/sequences/NN/times.txt`` and ``ROOT/poses/NN.txt`` (12 numbers a line, or
@@ -377,9 +377,9 @@ class KittiSequence:
                             f"colour: convert or replace this frame")
         return rgb
 
-    def load_input(self, i: int, size: tuple[int, int] | None = None) -> np.ndarray:
-        """Frame ``i`` as network input ``float32 (3, h, w)`` (see frames.to_model_input)."""
-        return _frames.to_model_input(self.load_rgb(i), size)
+    def load_image(self, i: int, size: tuple[int, int] | None = None) -> np.ndarray:
+        """Frame ``i`` as ``float32 (3, h, w)`` in [0, 1] (see frames.to_image)."""
+        return _frames.to_image(self.load_rgb(i), size)
 
     def _check_pair(self, i: int) -> int:
         i = self._check_index(i)
@@ -388,23 +388,22 @@ class KittiSequence:
                             f"(t-1, t) start at frame 1: use frames 1:{self.n_frames}")
         return i
 
-    def load_pair_input(self, i: int, size: tuple[int, int] | None = None) -> np.ndarray:
-        """Frames ``i-1`` and ``i`` stacked as ``float32 (6, h, w)``, ``i >= 1``."""
+    def load_pair(self, i: int, size: tuple[int, int] | None = None) -> np.ndarray:
+        """Frames ``i-1`` and ``i`` stacked as ``float32 (6, h, w)`` in [0, 1], ``i >= 1``."""
         i = self._check_pair(i)
-        return np.concatenate([self.load_input(i - 1, size), self.load_input(i, size)], axis=0)
+        return np.concatenate([self.load_image(i - 1, size), self.load_image(i, size)], axis=0)
 
-    def load_window_inputs(self, frames: Iterable[int],
-                           size: tuple[int, int] | None = None) -> np.ndarray:
-        """Pairs ``(t-1, t)`` for each ``t`` in ``frames`` as ``float32 (T, 6, h, w)``; each image
-        is read once even where consecutive pairs share it."""
+    def load_window(self, frames: Iterable[int], size: tuple[int, int] | None = None) -> np.ndarray:
+        """Pairs ``(t-1, t)`` for each ``t`` in ``frames`` as ``float32 (T, 6, h, w)`` in [0, 1]; each
+        image is read once even where consecutive pairs share it."""
         wanted = [self._check_pair(t) for t in frames]
         if not wanted:
-            raise ValueError("load_window_inputs needs at least one frame")
+            raise ValueError("load_window needs at least one frame")
         inputs: dict[int, np.ndarray] = {}
         for t in wanted:
             for k in (t - 1, t):
                 if k not in inputs:
-                    inputs[k] = self.load_input(k, size)
+                    inputs[k] = self.load_image(k, size)
         return np.stack([np.concatenate([inputs[t - 1], inputs[t]], axis=0) for t in wanted])
 
     # ---------------------------------------------------------------- calibration and times

@@ -1,4 +1,4 @@
-"""Evaluation of estimated trajectories: alignment and odometry metrics (SPEC section 6)."""
+"""Evaluation of estimated trajectories: alignment and odometry metrics."""
 
 from avo_xai.evaluation.alignment import (
                                         ALIGN_MODES,

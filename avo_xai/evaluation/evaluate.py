@@ -13,9 +13,8 @@ from avo_xai.data.kitti import KittiOdometry
 from avo_xai.evaluation.metrics import OdometryMetrics, evaluate_odometry
 from avo_xai.geometry import mirror_poses
 from avo_xai.inference.frames import FrameStack
-from avo_xai.inference.runner import SequencePrediction, predict_sequence
-from avo_xai.models.checkpoint import Checkpoint
-from avo_xai.models.vonet import VONet
+from avo_xai.inference.predict import SequencePrediction, predict_sequence
+from avo_xai.models.protocol import VOModel
 
 ZERO_MOTION = "zero-motion"
 #: The per-(model, sequence) numbers of a record: None throughout where there is no ground truth.
@@ -49,7 +48,7 @@ class EvaluationResult:
     records: list[EvaluationRecord]
     predictions: dict[tuple[str, str], SequencePrediction]
     ground_truth: dict[str, np.ndarray | None]
-    checkpoints: dict[str, Checkpoint] = field(default_factory=dict)
+    checkpoints: dict[str, object] = field(default_factory=dict)
     backend: str = "torch"
 
     def table(self, metric: str = "t_rel_percent") -> pd.DataFrame:
@@ -85,7 +84,7 @@ class EvaluationResult:
         return None
 
 
-def evaluate_models(models: dict[str, tuple[VONet, Checkpoint]], root: Path, seqs: list[str],
+def evaluate_models(models: dict[str, tuple[VOModel, object]], root: Path, seqs: list[str],
                     backend: str = "torch", onnx_paths: dict[str, Path] | None = None,
                     camera: str | None = None, zero_motion: bool = True, progress: bool = True,
                     mirror: bool = False) -> EvaluationResult:
@@ -133,7 +132,7 @@ def _record(model: str, seq: str, gt, est, note: str) -> EvaluationRecord:
 def stamp_metrics(checkpoint: Path, source, seqs: list[str], progress: bool = False) -> dict[str, dict]:
     """Evaluate a checkpoint on ``seqs`` and record the metrics in its provenance (the zoo shows
     them). Returns {seq: metrics}."""
-    from avo_xai.models.checkpoint import load_checkpoint, save_checkpoint
+    from avo_xai.models.vonet.checkpoint import load_checkpoint, save_checkpoint
 
     ckpt = load_checkpoint(checkpoint)
     model = ckpt.build_model()

@@ -1,4 +1,4 @@
-"""Odometry metrics (SPEC section 6): the KITTI segment metric, ATE and 1-frame RPE.
+"""Odometry metrics: the KITTI segment metric, ATE and 1-frame RPE.
 
 The segment metric follows the KITTI devkit's ``evaluate_odometry.cpp`` as re-implemented by
 kitti-odom-eval (``kitti_odometry.py``), whose numbers it reproduces:

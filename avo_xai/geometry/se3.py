@@ -1,6 +1,6 @@
 """SO(3) / SE(3) exponential and logarithm maps, inverse, composition and adjoint.
 
-Conventions (SPEC section 4): a twist is ``xi = (rho, phi)``, translation part first, rotation
+Conventions: a twist is ``xi = (rho, phi)``, translation part first, rotation
 part second; ``T = exp(xi^) = [[R, V(phi) rho], [0, 1]]`` with ``R = exp(phi^)`` and ``V`` the
 left Jacobian of SO(3). Every function takes arbitrary leading batch dimensions ``(...)``.
 

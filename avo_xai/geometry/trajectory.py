@@ -1,4 +1,4 @@
-"""Absolute poses <-> frame-to-frame increments (SPEC section 4).
+"""Absolute poses <-> frame-to-frame increments.
 
 The relative target of frame t is T*_t = inv(P_{t-1}) P_t; integrating increments from a start
 pose inverts that. The time axis is the one before the (4, 4) matrix axes, so ``(N, 4, 4)``

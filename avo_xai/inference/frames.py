@@ -69,20 +69,12 @@ class FrameStack:
         return FrameStack(sequence=self.sequence, frames=self.frames, size=self.size,
                           data=np.ascontiguousarray(self.data[..., ::-1]), hash_seed=self.hash_seed)
 
-    def pairs(self, start: int, stop: int) -> torch.Tensor:
-        """Network input (stop-start, 6, H, W) for pairs ending at local frames start..stop-1
-        (local frame k >= 1 pairs with k-1)."""
-        f = torch.from_numpy(self.data[start - 1:stop]).float().div_(255.0).sub_(0.5)
-        return torch.cat([f[:-1], f[1:]], dim=1)
-
     def images(self, start: int, stop: int) -> torch.Tensor:
         """Local frames start..stop-1 as float RGB in [0, 1], (stop-start, 3, H, W)."""
         return torch.from_numpy(self.data[start:stop]).float().div_(255.0)
 
     def model_pairs(self, model, start: int, stop: int) -> torch.Tensor:
-        """Like :meth:`pairs`, through ``model.preprocess`` (a model's own normalisation)."""
+        """Network input (stop-start, 6, H, W) of ``model`` for pairs ending at local frames
+        start..stop-1 (local frame k >= 1 pairs with k-1): the images through its ``preprocess``."""
         f = model.preprocess(self.images(start - 1, stop))
         return torch.cat([f[:-1], f[1:]], dim=1)
-
-    def pair(self, k: int) -> torch.Tensor:
-        return self.pairs(k, k + 1)[0]

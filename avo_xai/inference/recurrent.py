@@ -89,25 +89,26 @@ def run_context(model: VOModel, stack: FrameStack, batch: int = 16, progress: bo
     ``initial_state`` (the project's networks only): the state before the stack's first pair,
     for a stack that starts later in the sequence (a shard's window; the steps are the same
     one-step LSTM calls as from the start, so the states are those of the whole pass)."""
-    from avo_xai.models.vonet import VONet
+    from avo_xai.models.capabilities import has_batched_context
 
-    if initial_state is not None and not isinstance(model, VONet):
-        raise TypeError("initial_state is supported for the project's networks (VONet) only")
+    batched = has_batched_context(model)
+    if initial_state is not None and not batched:
+        raise TypeError("initial_state needs a model with a batched context pass (encode_pairs and run_features)")
 
     t0 = time.perf_counter()
     n = len(stack.frames)
     device = device_of(model)
     kind = model.context.kind
     with torch.no_grad():
-        if isinstance(model, VONet):  # the encoder batched over pairs, then the LSTM step by step
+        if batched:  # the per-pair work batched, then the recurrence step by step
             feats = []
-            for a in tqdm(range(1, n, batch), desc=f"{model.arch} {stack.sequence.seq}", unit="batch",
+            for a in tqdm(range(1, n, batch), desc=f"context {stack.sequence.seq}", unit="batch",
                           disable=not progress, leave=False):
-                feats.append(model.features(_model_pairs(model, stack, a, min(a + batch, n), device)))
+                feats.append(model.encode_pairs(_model_pairs(model, stack, a, min(a + batch, n), device)))
             init = None if initial_state is None else tuple(t.to(device) for t in initial_state)
             out = model.run_features(torch.cat(feats)[None], state=init, keep_states=keep_states)
             native = out.xi[0]
-            state: State = (out.h[0], out.c[0])
+            state: State = out.states(0)
             final = out.final
             reference, has_ref = torch.zeros_like(native), torch.zeros(len(native), dtype=torch.bool)
             xi = native

@@ -40,6 +40,7 @@ from avo_xai.errors import CheckpointError
 from avo_xai.geometry.se3 import se3_inverse, se3_log
 from avo_xai.models.contract import check_input_size
 from avo_xai.models.protocol import ContextSpec, ModelCard
+from avo_xai.models.registry import ModelFamily, register_family, stem_name
 
 #: The encoder blocks of DeepVO-pytorch's model.py: name, kernel, stride (padding (k-1)//2).
 LAYERS: tuple[tuple[str, int, int], ...] = (
@@ -338,7 +339,7 @@ def load_deepvo_pytorch(path, input_size: tuple[int, int] = DEFAULT_INPUT_SIZE) 
     a "state_dict" / "model" entry; a DataParallel ``module.`` prefix is removed) for frames of
     ``input_size`` (H, W). Keys must match the layout exactly (a file saved by PyTorch 0.4.0,
     without BatchNorm's ``num_batches_tracked``, is accepted: eval mode does not read it)."""
-    from avo_xai.models.checkpoint import sha256_of
+    from avo_xai._fs import sha256_of
 
     path = Path(path).expanduser()
     size = check_input_size(input_size, f"DeepVO-pytorch input size for {path}")
@@ -426,3 +427,16 @@ def load_deepvo_pytorch_spec(spec: str) -> tuple[DeepVOPytorch, ModelCard]:
     """``deepvo-pytorch:PATH[:HxW]`` -> the adapter and its card."""
     path, size = parse_deepvo_pytorch_spec(spec)
     return load_deepvo_pytorch(path, size)
+
+
+def _files(spec: str) -> list[Path]:
+    try:
+        return [parse_deepvo_pytorch_spec(spec)[0]]
+    except CheckpointError:
+        return []
+
+
+FAMILY = register_family(ModelFamily(
+    name="deepvo-pytorch", prefix=SPEC_PREFIX, load=load_deepvo_pytorch_spec, files=_files,
+    display=lambda spec, card: stem_name("deepvo-pytorch", card.path),
+    help="deepvo-pytorch:PATH[:HxW], a state_dict of ChiWeiHsiao/DeepVO-pytorch (default 184x608)"))

@@ -19,6 +19,7 @@ import torch
 from avo_xai.errors import CheckpointError
 from avo_xai.models.contract import check_contract, check_target_cov
 from avo_xai.models.protocol import ModelCard, VOModel, as_vo_model
+from avo_xai.models.registry import ModelFamily, register_family, stem_name
 
 DEFAULT_FACTORY = "build"
 
@@ -63,7 +64,7 @@ def register_user_module(module) -> None:
 
 def load_python_model(spec: str) -> tuple[VOModel, ModelCard]:
     """Import the file of ``spec``, build its model, check the protocol's required members."""
-    from avo_xai.models.checkpoint import sha256_of
+    from avo_xai._fs import sha256_of
 
     path, factory = parse_python_spec(spec)
     if not path.is_file():
@@ -110,3 +111,20 @@ def load_python_model(spec: str) -> tuple[VOModel, ModelCard]:
                      target_cov=target_cov, provenance={"file": str(path), "factory": factory,
                                                         "probe_fingerprint": report.fingerprint})
     return model.eval(), card
+
+
+def _files(spec: str) -> list[Path]:
+    try:
+        return [parse_python_spec(spec)[0]]
+    except CheckpointError:
+        return []
+
+
+def _display(spec: str, card) -> str:
+    factory = (card.provenance or {}).get("factory", DEFAULT_FACTORY)
+    return stem_name("python", card.path) + (f":{factory}" if factory != DEFAULT_FACTORY else "")
+
+
+FAMILY = register_family(ModelFamily(
+    name="python", prefix="python:", load=load_python_model, files=_files, display=_display,
+    help="python:FILE.py[:FACTORY], your own module (the file is imported, which runs it)"))

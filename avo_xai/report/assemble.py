@@ -6,8 +6,8 @@ from pathlib import Path
 
 from avo_xai._fs import atomic_dir, check_output_dir, check_output_file
 from avo_xai.report.html import Section, key_values, render_report
-from avo_xai.report.sections import KINDS, Layout, figures, sections
-from avo_xai.results import build_manifest, read_manifest, write_manifest
+from avo_xai.report.folder import Layout, ResultFolder
+from avo_xai.results import build_manifest, write_manifest
 
 
 def assemble(folders: list[str | Path], out: str | Path, fmt: str = "html", title: str = "avo-xai report") -> Path:
@@ -17,7 +17,8 @@ def assemble(folders: list[str | Path], out: str | Path, fmt: str = "html", titl
     if fmt not in ("html", "png"):
         raise ValueError(f"format must be html or png, not {fmt!r}")
     folders = [Path(f) for f in folders]
-    manifests = [read_manifest(f, KINDS) for f in folders]  # all checked before anything is written
+    parts = [ResultFolder(f) for f in folders]  # every manifest and kind checked before anything is written
+    manifests = [part.manifest for part in parts]
     out = Path(out)
     if fmt == "html":
         target = out if out.suffix == ".html" else out / "report.html"
@@ -25,8 +26,8 @@ def assemble(folders: list[str | Path], out: str | Path, fmt: str = "html", titl
         body = [Section("Contents", tables=[key_values({f"{k + 1}. {m['kind']}": str(f) for k, (f, m) in
                                                        enumerate(zip(folders, manifests))})])]
         # every section of every part, its frame viewer and animation included
-        for k, f in enumerate(folders):
-            body += sections(f, layout=Layout(report_dir=target.parent.resolve(), viewer_id=f"frame-viewer-{k + 1}"))
+        for k, part in enumerate(parts):
+            body += part.sections(Layout(report_dir=target.parent.resolve(), viewer_id=f"frame-viewer-{k + 1}"))
         if target.parent != Path("."):
             target.parent.mkdir(parents=True, exist_ok=True)
         return render_report(target, title, body, subtitle=f"assembled from {len(folders)} result folders")
@@ -34,8 +35,8 @@ def assemble(folders: list[str | Path], out: str | Path, fmt: str = "html", titl
 
     check_output_dir(out, folders, kind="report")
     with atomic_dir(out) as tmp:
-        for k, (f, m) in enumerate(zip(folders, manifests)):
-            for name, fig in figures(f):
+        for k, (part, m) in enumerate(zip(parts, manifests)):
+            for name, fig in part.figures():
                 fig.savefig(tmp / f"{k + 1:02d}_{m['kind']}_{name}.png", dpi=300, bbox_inches="tight")
                 plt.close(fig)
         write_manifest(tmp, build_manifest("report", {"format": "png", "title": title},

@@ -31,7 +31,6 @@ import pandas as pd
 from avo_xai._progress import tqdm
 from avo_xai.errors import ResultError
 from avo_xai.report.html import Figure, Section, Table, Viewer, figure_to_png, linked_table, png_data_uri
-from avo_xai.results import MANIFEST
 
 FRAMES_FILE = "frames.json"
 
@@ -132,32 +131,15 @@ def _from_json(folder: Path, path: Path) -> FrameIndex:
     return FrameIndex(tuple(frames), tuple(models), maps, default, path)
 
 
-def _from_panels(folder: Path) -> FrameIndex:
-    """The index of a folder written before frames.json: its panels/ folder, the manifest's map."""
-    panels = folder / "panels"
-    frames = sorted(int(p.stem) for p in panels.glob("*.png") if p.stem.isdigit()) if panels.is_dir() else []
-    if not frames:
-        raise ResultError(f"{panels} holds no PNG panels and {folder / FRAMES_FILE} is missing, so {folder} is an "
-                          f"incomplete result; {_RERUN}")
-    try:
-        manifest = json.loads((folder / MANIFEST).read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, ValueError, RecursionError):
-        manifest = {}
-    params = manifest.get("parameters") if isinstance(manifest, dict) else None
-    name = params.get("map", "combined") if isinstance(params, dict) else "combined"
-    name = name if isinstance(name, str) and name else "combined"
-    models = manifest.get("models", []) if isinstance(manifest, dict) else []
-    models = tuple(m for m in models if isinstance(m, str)) if isinstance(models, list) else ()
-    return FrameIndex(tuple(frames), models, {name: "panels/{frame:06d}.png"}, name, panels)
-
-
 def read_frame_index(folder: str | Path, check_files: bool = True) -> FrameIndex:
-    """The frame index of a saliency result folder: ``frames.json``, or (older folders) the
-    ``panels/*.png`` files. A damaged ``frames.json``, or (``check_files``) a panel it lists that
-    is missing, raises :class:`ResultError` naming the file."""
+    """The frame index of a saliency result folder (``frames.json``). A missing or damaged
+    ``frames.json``, or (``check_files``) a panel it lists that is missing, raises
+    :class:`ResultError` naming the file."""
     folder = Path(folder)
     path = folder / FRAMES_FILE
-    index = _from_json(folder, path) if path.exists() else _from_panels(folder)
+    if not path.exists():
+        raise ResultError(f"{path} is missing, so {folder} is an incomplete result; {_RERUN}")
+    index = _from_json(folder, path)
     if check_files:
         missing = [index.panel(folder, name, t) for name in index.maps for t in index.frames
                    if not index.panel(folder, name, t).is_file()]
@@ -344,7 +326,7 @@ def prediction_sections(folder: str | Path, compact: bool = False, viewer: bool 
     attribution statistic, a summary per model (with the frame of the largest speed error
     linked to the viewer where the report has one: ``viewer`` and not ``compact``) and, unless
     ``compact``, the per-frame table; none without the table."""
-    from avo_xai.analyses.prediction import prediction_summary
+    from avo_xai.evaluation.prediction import prediction_summary
     from avo_xai.viz.prediction_plot import error_timeline
 
     folder = Path(folder)

@@ -14,6 +14,7 @@ from avo_xai.data.frames import resize_rgb
 from avo_xai.data.kitti import KittiOdometry
 from avo_xai.errors import DataError
 from avo_xai.geometry import mirror_poses, relative_poses, se3_log
+from avo_xai.models.protocol import default_preprocess
 
 
 @dataclass
@@ -211,14 +212,23 @@ def _motion(T_star: torch.Tensor, a: int, b: int) -> torch.Tensor:
     return T_star[a] if b == a + 1 else torch.linalg.multi_dot(list(T_star[a:b]))
 
 
-def make_batch(data: list[SequenceData], windows: list[Window], flip: np.ndarray | None = None):
-    """Stack windows into pairs (B, T, 6, H, W) float32 in [-0.5, 0.5] and T* (B, T, 4, 4)."""
+#: ITU-R BT.601 luma weights: a colour frame as a gray camera (KITTI's image_0) sees it
+_LUMA = torch.tensor([0.299, 0.587, 0.114]).view(1, 3, 1, 1)
+
+
+def make_batch(data: list[SequenceData], windows: list[Window], flip: np.ndarray | None = None,
+               gray: np.ndarray | None = None):
+    """Stack windows into network input pairs (B, T, 6, H, W) (the FlowNet convention of avo-xai's
+    networks) and T* (B, T, 4, 4)."""
     pairs, targets = [], []
     eye = torch.eye(4)
     for k, w in enumerate(windows):
         d = data[w.seq]
         idx = [w.start + o for o in w.frame_offsets()]
-        f = d.frames[idx].float().div_(255.0).sub_(0.5)
+        images = d.frames[idx].float().div_(255.0)
+        if gray is not None and gray[k]:  # the window as a gray camera records it, replicated to RGB
+            images = (images * _LUMA).sum(1, keepdim=True).expand_as(images)
+        f = default_preprocess(images)
         p = torch.cat([f[:-1], f[1:]], dim=1)
         T = torch.stack([_motion(d.T_star, a, b) for a, b in zip(idx[:-1], idx[1:])])
         for j, kind in enumerate(w.edits or ()):
@@ -229,7 +239,7 @@ def make_batch(data: list[SequenceData], windows: list[Window], flip: np.ndarray
                 p[j] = torch.cat([f[j + 1], f[j]])
                 T[j] = torch.linalg.inv(T[j])
             elif kind == EDIT_BLACK:  # nothing seen, nothing estimated
-                p[j] = -0.5
+                p[j] = default_preprocess(torch.zeros_like(p[j]))
                 T[j] = eye
         if flip is not None and flip[k]:
             p = p.flip(-1)

@@ -18,15 +18,15 @@ from avo_xai._fs import atomic_file
 from avo_xai._hardware import cpu_has_native_bf16
 from avo_xai._progress import tqdm
 from avo_xai.errors import AvoXaiError, CheckpointError, DataError, NumericalError
-from avo_xai.models.checkpoint import (
+from avo_xai.models.vonet.checkpoint import (
     load_checkpoint,
     load_into,
     plain,
     save_checkpoint,
     target_statistics_problem,
 )
-from avo_xai.models.config import ModelConfig
-from avo_xai.models.vonet import VONet
+from avo_xai.models.vonet.config import ModelConfig
+from avo_xai.models.vonet.network import VONet
 from avo_xai.training.data import (
     PairEdits,
     SequenceData,
@@ -55,6 +55,7 @@ class TrainSettings:
     val_fraction: float = 0.05
     patience: int = 6
     flip: float = 0.0  # probability of mirroring a window (0: none, as in the paper)
+    gray: float = 0.0  # probability of showing a window in gray (a gray camera's frames, e.g. KITTI image_0)
     seed: int = 0
     threads: int | None = None
     lr_decay: bool = False  # cosine decay of the learning rate to 5 % over the epochs
@@ -82,12 +83,6 @@ class TrainSettings:
         d["config"] = self.config.to_dict()
         d["train_seqs"] = list(self.train_seqs)
         d["extra_roots"] = list(self.extra_roots)
-        # settings of runs from before these options compare equal
-        for key, default in (("extra_roots", []), ("precision", "fp32"), ("ema", 0.0), ("loss_weighting", "paper"),
-                             ("weight_warmup", 0), ("static_pairs", 0.0), ("reversed_pairs", 0.0),
-                             ("black_pairs", 0.0), ("drop_frames", 0.0)):
-            if d[key] == default:
-                del d[key]
         # plain JSON values only (no tuples, paths or numpy scalars): the dict goes into weights-only
         # state and checkpoint files, and --resume compares it with the stored one exactly
         return json.loads(json.dumps(plain(d)))
@@ -175,6 +170,7 @@ class _Run:
     sched: torch.optim.lr_scheduler.LRScheduler | None
     provenance: dict
     flip_rng: np.random.Generator
+    gray_rng: np.random.Generator
     state: dict | None  # the training state to resume from
     start_epoch: int = 0
     best: float = float("inf")
@@ -246,7 +242,8 @@ def _set_up(settings: TrainSettings, out: Path, resume: bool, progress: bool,
     return _Run(settings=settings, out=out, device=device, spath=state_path(out), progress=progress, t_start=t_start,
                 encoder_dtype=encoder_dtype, data=data, sampler=sampler, mean=mean, cov=cov, model=model,
                 averaged=averaged, kept=kept, criterion=criterion, criteria=criteria, opt=opt, sched=sched,
-                provenance=provenance, flip_rng=np.random.default_rng(settings.seed + 7), state=state)
+                provenance=provenance, flip_rng=np.random.default_rng(settings.seed + 7),
+                gray_rng=np.random.default_rng(settings.seed + 11), state=state)
 
 
 def _initial_weights(model: VONet, settings: TrainSettings) -> dict:
@@ -365,7 +362,8 @@ def _train_epoch(run: _Run, epoch: int) -> float | None:
                disable=not run.progress, leave=False)
     for windows in bar:
         flip = run.flip_rng.random(len(windows)) < settings.flip
-        pairs, T = make_batch(run.data, windows, flip if settings.flip > 0 else None)
+        gray = run.gray_rng.random(len(windows)) < settings.gray if settings.gray > 0 else None
+        pairs, T = make_batch(run.data, windows, flip if settings.flip > 0 else None, gray)
         pairs, T = pairs.to(run.device), T.to(run.device)
         xi, _ = model(pairs, encoder_dtype=run.encoder_dtype)
         loss = criterion(xi, T).mean()

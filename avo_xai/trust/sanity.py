@@ -27,6 +27,9 @@ from skimage.metrics import structural_similarity
 from torch import nn
 
 from avo_xai.errors import AvoXaiError
+from avo_xai.report.html import Section
+from avo_xai.trust.base import CheckOutput, TrustCheck, register_check, rows
+from avo_xai.trust.report import figure_of
 
 #: A cascade stage: its name and the modules it re-initialises.
 Stage = tuple[str, list[nn.Module]]
@@ -49,17 +52,14 @@ def cascade_stages(model: nn.Module) -> list[Stage]:
     order (registration usually follows the forward pass, but need not; parameters held by
     non-leaf modules are in no stage). Pass your own list of ``(name, [modules])`` where it
     does not fit."""
-    from avo_xai.models.vonet import VONet
+    from avo_xai.models.capabilities import randomisation_stages
 
     if not isinstance(model, nn.Module):
         raise AvoXaiError(f"sanity checks need a torch module (torch.nn.Module), not {type(model).__name__}; "
                           "pass the network itself, not a wrapper or a checkpoint")
-    if isinstance(model, VONet):
-        stages: list[Stage] = [("head", [model.head]), ("lstm", [model.lstm])]
-        if model.attention is not None:
-            stages.append(("attention", [model.attention]))
-        stages += [(name, [block]) for name, block in reversed(list(model.encoder.named_children()))]
-        return stages
+    own = randomisation_stages(model)
+    if own is not None:
+        return own
     leaves = [(name, m) for name, m in model.named_modules()
               if not any(True for _ in m.children()) and any(True for _ in m.parameters(recurse=False))]
     if not leaves:
@@ -250,18 +250,68 @@ def cascading_randomisation(model: nn.Module, explain: Explain, stages: Sequence
 
 
 def ig_explainer(checkpoint, stack, frames: range, settings=None, which: str = "combined") -> Explain:
-    """``explain`` for integrated gradients (:class:`~avo_xai.attribution.engine.SequenceIG`):
+    """``explain`` for integrated gradients (:class:`~avo_xai.attribution.engine.SequenceExplainer`):
     the (N, H, W) magnitude maps ``which`` ("prev", "cur", "combined") of ``frames``.
 
     Randomised copies are recorded under the trained ``checkpoint`` (same sha256), so the cache
     is never used; completeness warnings are off (a random network's IG is not what is judged)."""
-    from avo_xai.attribution.engine import IGSettings, SequenceIG
+    from avo_xai.attribution.engine import AttributionSettings, SequenceExplainer
 
-    base = settings or IGSettings()
-    quiet = IGSettings(**{**{k: getattr(base, k) for k in base.__dataclass_fields__}, "warn_above": math.inf})
+    base = settings or AttributionSettings()
+    quiet = AttributionSettings(**{**{k: getattr(base, k) for k in base.__dataclass_fields__}, "warn_above": math.inf})
 
     def explain(model: nn.Module) -> np.ndarray:
-        ig = SequenceIG(model, checkpoint, quiet, name=getattr(checkpoint, "arch", None))
+        ig = SequenceExplainer(model, checkpoint, quiet, name=getattr(checkpoint, "arch", None))
         return ig.explain(stack, frames, progress=False, cache=None).saliency_stack(which)
 
     return explain
+
+
+# -- the trust check ---------------------------------------------------------------------------------
+class SanityCheck(TrustCheck):
+    """Cascading randomisation of every method's maps on a few evenly spaced frames."""
+
+    name, title, files = "cascading_randomisation", "Sanity: cascading randomisation", ("sanity.csv",)
+
+    def enabled(self, trust) -> bool:
+        return bool(trust.sanity) and trust.sanity_frames > 0
+
+    def run(self, ctx) -> CheckOutput:
+        from avo_xai.attribution.engine import AttributionSettings, SequenceExplainer
+
+        if not isinstance(ctx.model, nn.Module):
+            return CheckOutput()
+        s = ctx.settings
+        quiet = AttributionSettings(**{**{k: getattr(s, k) for k in s.__dataclass_fields__},
+                                       "steps": ctx.trust.sanity_steps, "tolerance": None, "warn_above": math.inf})
+        chosen = ctx.spaced(ctx.trust.sanity_frames)
+        parts, tables = [], []
+        for method in ctx.attributions:
+            def explain(m, method=method):
+                e = SequenceExplainer(m, ctx.card, quiet, name=ctx.name, method=method, labels=ctx.labels)
+                return e.explain(ctx.stack, chosen, T_star=ctx.T_star, progress=False).saliency_stack()
+
+            result = cascading_randomisation(ctx.model, explain, seed=ctx.trust.seed, keep_maps=False)
+            parts += [result.to_frame(ctx.name, method),
+                      rows(ctx.name, method, self.name, "flagged", "", float(result.flagged()))]
+            tables.append(result.table.assign(model=ctx.name, method=method))
+        if not parts:
+            return CheckOutput()
+        return CheckOutput(rows=pd.concat(parts, ignore_index=True),
+                           tables={"sanity.csv": pd.concat(tables, ignore_index=True)})
+
+    def figures(self, folder) -> list[tuple[str, object]]:
+        from avo_xai.viz.sanity_plot import sanity_figure
+
+        trust = folder.csv("trust.csv")
+        cascade = trust[(trust["check"] == self.name) & trust["metric"].isin(["spearman", "ssim"])]
+        return [("sanity", sanity_figure(cascade, title="Cascading randomisation (head to conv1)"))] if len(cascade) else []
+
+    def sections(self, folder) -> list[Section]:
+        fig = figure_of(folder, "sanity", "Cascading randomisation: rank correlation and SSIM of |A| with the trained "
+                                          "model's maps, as the layers are re-initialised from the head down to conv1 "
+                                          "(Adebayo et al. 2018).")
+        return [Section(self.title, figures=fig)] if fig else []
+
+
+SANITY = register_check(SanityCheck())

@@ -4,13 +4,18 @@ a method), a deletion and an insertion panel each. Reads finished curves; runs n
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 import numpy as np
 from matplotlib.figure import Figure
 
-if TYPE_CHECKING:
-    from avo_xai.trust.faithfulness import FaithfulnessCurves
+
+class FaithfulnessCurves(Protocol):
+    """What the figure reads of a set of curves (:class:`avo_xai.trust.curves.FaithfulnessCurves`)."""
+
+    frame: int
+    fractions: np.ndarray
+    curves: Mapping[tuple[str, str, str], np.ndarray]
 
 ORDER_COLOURS = {"morf": "#c0392b", "lerf": "#2166ac", "random": "#7f7f7f"}
 REPLACEMENT_STYLES = {"plain": "-", "road": "--"}

@@ -87,7 +87,7 @@ def error_timeline(table: pd.DataFrame, stats: pd.DataFrame | None = None, stat:
 
 def speed_bars(summary: pd.DataFrame) -> Figure:
     """Mean estimated against mean true speed per model (from
-    :func:`~avo_xai.analyses.prediction.prediction_summary`)."""
+    :func:`~avo_xai.evaluation.prediction.prediction_summary`)."""
     fig, ax = plt.subplots(figsize=(4.5, 2.6))
     x = np.arange(len(summary))
     ax.bar(x - 0.2, summary["mean_est_speed_m"], 0.4, label="estimate")

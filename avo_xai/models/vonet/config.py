@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, replace
 
-# FlowNetS encoder layer table (SPEC section 3): name, output channels, kernel, stride.
+# FlowNetS encoder layer table: name, output channels, kernel, stride.
 FLOWNETS_LAYERS: tuple[tuple[str, int, int, int], ...] = (
     ("conv1", 64, 7, 2), ("conv2", 128, 5, 2), ("conv3", 256, 5, 2), ("conv3_1", 256, 3, 1),
     ("conv4", 512, 3, 2), ("conv4_1", 512, 3, 1), ("conv5", 512, 3, 2), ("conv5_1", 512, 3, 1),

@@ -9,8 +9,8 @@ from __future__ import annotations
 from pathlib import Path
 
 from avo_xai.errors import CheckpointError
-from avo_xai.models.checkpoint import Checkpoint, load_checkpoint
-from avo_xai.models.vonet import VONet
+from avo_xai.models.vonet.checkpoint import Checkpoint, load_checkpoint
+from avo_xai.models.vonet.network import VONet
 
 WEIGHTS_DIR = Path(__file__).parent / "weights"
 ZOO: dict[str, str] = {"avo": "avo-small.pt", "deepvo": "deepvo-small.pt"}

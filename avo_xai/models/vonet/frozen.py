@@ -22,14 +22,13 @@ from torch import nn
 from torch.nn.utils.fusion import fuse_conv_bn_eval
 
 from avo_xai.errors import AvoXaiError
-from avo_xai.models.encoder import ConvBlock
-from avo_xai.models.vonet import VONet
+from avo_xai.models.vonet.encoder import ConvBlock
 
 
 class FrozenStep(nn.Module):
     """One step of ``model`` (pair -> xi with the state before it held fixed), weights frozen."""
 
-    def __init__(self, model: VONet) -> None:
+    def __init__(self, model: nn.Module) -> None:
         super().__init__()
         m = copy.deepcopy(model).eval()
         convs, slopes = [], []
@@ -51,6 +50,17 @@ class FrozenStep(nn.Module):
         for p in self.parameters():
             p.requires_grad_(False)
         self.to(memory_format=torch.channels_last)
+
+    def bytes_per_sample(self, size: tuple[int, int], device=None) -> int:
+        """Rough bytes kept for backward per IG step: outputs of every layer after the stem, x2."""
+        with torch.no_grad():
+            z = self.stem_output(torch.zeros(1, 6, *size, device=device))
+            total = z.numel()
+            x = z.permute(0, 3, 1, 2)
+            for conv in self.convs:
+                x = conv(x)
+                total += x.numel()
+        return 2 * 4 * total
 
     def stem_output(self, pair: torch.Tensor) -> torch.Tensor:
         """First convolution of the (N, 6, H, W) pair (affine in the pair), as a contiguous

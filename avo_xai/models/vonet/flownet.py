@@ -14,8 +14,8 @@ from pathlib import Path
 import torch
 
 from avo_xai.errors import CheckpointError
-from avo_xai.models.config import FLOWNETS_LAYERS
-from avo_xai.models.vonet import VONet
+from avo_xai.models.vonet.config import FLOWNETS_LAYERS
+from avo_xai.models.vonet.network import VONet
 
 #: parts of FlowNetS that a VO encoder does not use (the flow decoder)
 DECODER_PREFIXES = ("deconv", "predict_flow", "upsampled_flow")

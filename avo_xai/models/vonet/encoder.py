@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from avo_xai.models.config import FLOWNETS_LAYERS, ModelConfig
+from avo_xai.models.vonet.config import FLOWNETS_LAYERS, ModelConfig
 
 
 class ConvBlock(nn.Sequential):

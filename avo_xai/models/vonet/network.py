@@ -9,9 +9,9 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from avo_xai.models.attention import SelfAttention
-from avo_xai.models.config import ARCHITECTURES, ModelConfig
-from avo_xai.models.encoder import FlowNetSEncoder
+from avo_xai.models.vonet.attention import SelfAttention
+from avo_xai.models.vonet.config import ARCHITECTURES, ModelConfig
+from avo_xai.models.vonet.encoder import FlowNetSEncoder
 from avo_xai.models.protocol import ContextSpec, default_preprocess
 
 #: (h, c), each (B, layers, hidden). Batch-first, unlike nn.LSTM's (layers, B, hidden), so that
@@ -31,6 +31,10 @@ class SequenceOutput:
 
     def state_before(self, t: int) -> LSTMState:
         return self.h[:, t], self.c[:, t]
+
+    def states(self, b: int = 0) -> LSTMState:
+        """The state before every step of batch row ``b``, batch-first (one row a step)."""
+        return self.h[b], self.c[b]
 
 
 class VONet(nn.Module):
@@ -154,6 +158,37 @@ class VONet(nn.Module):
         flat = pairs.flatten(0, 1)
         f = torch.cat([self.features(flat[k:k + encoder_batch]) for k in range(0, len(flat), encoder_batch)])
         return self.run_features(f.view(b, t, -1), state)
+
+    # -- capabilities (avo_xai.models.capabilities) -------------------------------------------
+    def frozen_step(self):
+        """A frozen copy laid out for input gradients of one step: the engine's fast IG path."""
+        from avo_xai.models.vonet.frozen import FrozenStep
+
+        return FrozenStep(self)
+
+    def encode_pairs(self, pairs: torch.Tensor) -> torch.Tensor:
+        """(N, 6, H, W) -> (N, C): the per-pair features, batched (with :meth:`run_features`, a
+        context pass that can start from a stored state)."""
+        return self.features(pairs)
+
+    def export_onnx(self, path, input_size: tuple[int, int] | None = None):
+        """One recurrent step as an ONNX graph (onnxruntime inference)."""
+        from avo_xai.models.vonet.onnx import export_step
+
+        return export_step(self, path, input_size)
+
+    def onnx_xi(self, session, stack, progress: bool = False):
+        """xi of every pair of ``stack`` by an onnxruntime session of :meth:`export_onnx`."""
+        from avo_xai.models.vonet.onnx import onnx_sequence_xi
+
+        return onnx_sequence_xi(session, self, stack, progress)
+
+    def randomisation_stages(self) -> list[tuple[str, list[nn.Module]]]:
+        """The cascade of the sanity check, top down: head, LSTM, attention, encoder blocks."""
+        stages: list[tuple[str, list[nn.Module]]] = [("head", [self.head]), ("lstm", [self.lstm])]
+        if self.attention is not None:
+            stages.append(("attention", [self.attention]))
+        return stages + [(name, [block]) for name, block in reversed(list(self.encoder.named_children()))]
 
     def describe(self) -> str:
         n = sum(p.numel() for p in self.parameters())

@@ -1,4 +1,4 @@
-"""ONNX export of one recurrent step, (pair, h, c) -> (xi, h, c), and an onnxruntime session."""
+"""ONNX export of one recurrent step, (pair, h, c) -> (xi, h, c), and its xi over a sequence."""
 
 from __future__ import annotations
 
@@ -6,18 +6,18 @@ import os
 import warnings
 from pathlib import Path
 
+import numpy as np
 import torch
 from torch import nn
 
 from avo_xai._fs import atomic_file
-from avo_xai.models.vonet import VONet
 
 INPUTS = ("pair", "h", "c")
 OUTPUTS = ("xi", "h_out", "c_out")
 
 
 class _Step(nn.Module):
-    def __init__(self, model: VONet) -> None:
+    def __init__(self, model: nn.Module) -> None:
         super().__init__()
         self.model = model
 
@@ -26,7 +26,7 @@ class _Step(nn.Module):
         return xi, h2, c2
 
 
-def export_step(model: VONet, path: str | os.PathLike, input_size: tuple[int, int] | None = None) -> Path:
+def export_step(model: nn.Module, path: str | os.PathLike, input_size: tuple[int, int] | None = None) -> Path:
     """Write a single-file ONNX graph of one step with a dynamic batch dimension.
 
     States are batch-first, (B, layers, hidden), as everywhere in avo-xai.
@@ -43,11 +43,14 @@ def export_step(model: VONet, path: str | os.PathLike, input_size: tuple[int, in
     return path
 
 
-def onnx_session(path: str | os.PathLike, threads: int | None = None):
-    """An onnxruntime session on the CPU provider (named explicitly, as onnxruntime asks)."""
-    import onnxruntime as ort
+def onnx_sequence_xi(session, model: nn.Module, stack, progress: bool = False) -> np.ndarray:
+    """xi of every pair of ``stack``, one step of the exported graph at a time from a zero state."""
+    from avo_xai._progress import tqdm
 
-    opts = ort.SessionOptions()
-    opts.intra_op_num_threads = threads or os.cpu_count() or 1
-    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    return ort.InferenceSession(str(path), sess_options=opts, providers=["CPUExecutionProvider"])
+    h, c = (s.numpy() for s in model.zero_state(1, torch.zeros(1)))
+    xis = []
+    for k in tqdm(range(1, len(stack.frames)), desc=f"{model.arch} {stack.sequence.seq} (onnxruntime)",
+                  unit="pair", disable=not progress, leave=False):
+        xi, h, c = session.run(None, {"pair": stack.model_pairs(model, k, k + 1).numpy(), "h": h, "c": c})
+        xis.append(xi[0])
+    return np.asarray(xis, dtype=np.float64)

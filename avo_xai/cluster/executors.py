@@ -209,8 +209,7 @@ def _ship_user_modules(ray) -> None:
 
 
 def _warm_up() -> int:
-    import avo_xai.analyses.saliency  # noqa: F401  (what every shard imports)
-    import avo_xai.attribution.shards  # noqa: F401
+    import avo_xai.attribution.shards  # noqa: F401  (what every shard imports)
 
     return os.getpid()
 

@@ -14,15 +14,13 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import torch
 
-from avo_xai._progress import tqdm
 from avo_xai.errors import AvoXaiError, NumericalError
 from avo_xai.geometry import integrate_xi
 from avo_xai.inference.frames import FrameStack
 from avo_xai.inference.recurrent import run_context
 from avo_xai.models.protocol import VOModel
-from avo_xai.models.vonet import VONet
+from avo_xai.models.capabilities import exports_onnx
 
 BACKENDS = ("torch", "onnxruntime")
 
@@ -43,16 +41,6 @@ def _torch_xi(model: VOModel, stack: FrameStack, batch: int, progress: bool) -> 
     """xi and the native outputs of every pair (one context pass, no per-frame states kept)."""
     ctx = run_context(model, stack, batch=batch, progress=progress, keep_states=False)
     return ctx.xi.detach().cpu().double().numpy(), ctx.native.detach().cpu().double().numpy()
-
-
-def _onnx_xi(session, model: VONet, stack: FrameStack, progress: bool) -> np.ndarray:
-    h, c = (s.numpy() for s in model.zero_state(1, torch.zeros(1)))
-    xis = []
-    for k in tqdm(range(1, len(stack.frames)), desc=f"{model.arch} {stack.sequence.seq} (onnxruntime)",
-                  unit="pair", disable=not progress, leave=False):
-        xi, h, c = session.run(None, {"pair": stack.pairs(k, k + 1).numpy(), "h": h, "c": c})
-        xis.append(xi[0])
-    return np.asarray(xis, dtype=np.float64)
 
 
 def _own_trajectory(model, own, xi: np.ndarray, natives, start: np.ndarray) -> np.ndarray | None:
@@ -90,16 +78,16 @@ def predict_sequence(model: VOModel, stack: FrameStack, backend: str = "torch",
     t0 = time.perf_counter()
     model.eval()
     natives = None
-    if backend == "onnxruntime" and not isinstance(model, VONet):
-        backend = "torch"  # only the project's networks export to ONNX; the prediction records this
+    if backend == "onnxruntime" and not exports_onnx(model):
+        backend = "torch"  # a model without an ONNX step runs on torch; the prediction records this
     if backend == "torch":
         xi, natives = _torch_xi(model, stack, batch, progress)
     else:
-        from avo_xai.models.onnx_export import onnx_session
+        from avo_xai.models.onnx_cache import onnx_session
 
         if onnx_path is None:
             raise AvoXaiError("the onnxruntime backend needs an exported model (avo-xai export)")
-        xi = _onnx_xi(onnx_session(onnx_path), model, stack, progress)
+        xi = model.onnx_xi(onnx_session(onnx_path), stack, progress)
     if not np.all(np.isfinite(xi)):
         bad = int(np.argmax(~np.isfinite(xi).all(axis=1)))
         raise NumericalError(f"{getattr(model, 'arch', 'the model')} produced NaN at frame {stack.frames[bad + 1]} of sequence "

@@ -30,11 +30,13 @@ from __future__ import annotations
 
 import itertools
 import math
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 import pandas as pd
+from arch.bootstrap import CircularBlockBootstrap, optimal_block_length
 
 from avo_xai.errors import AvoXaiError
 
@@ -75,6 +77,10 @@ class Interval:
                 f"{self.high:.{digits}g}]")
 
 
+#: the shortest series arch's Politis-White estimate takes
+MIN_PW_FRAMES = 11
+
+
 # -- block length ---------------------------------------------------------------------------------
 def cube_root_block(n: int) -> int:
     """The textbook rate rule ceil(n^(1/3)): right order of growth, blind to how correlated the
@@ -82,47 +88,18 @@ def cube_root_block(n: int) -> int:
     return max(1, math.ceil(n ** (1.0 / 3.0)))
 
 
-def _flat_top(t: np.ndarray) -> np.ndarray:
-    """The trapezoidal flat-top lag window of Politis and Romano (1995)."""
-    a = np.abs(t)
-    return np.where(a <= 0.5, 1.0, np.where(a <= 1.0, 2.0 * (1.0 - a), 0.0))
-
-
 def auto_block_length(x: np.ndarray) -> int:
-    """Data-driven circular-block length of one series (Politis and White 2004, corrected by
-    Patton, Politis and White 2009): the lag where autocorrelations stop being significant sets
-    a flat-top window, whose spectral estimates give the length that minimises the mean
-    squared error of the bootstrap variance. 1 for a constant or uncorrelated series."""
+    """Data-driven circular-block length of one series: the Politis and White (2004) rule as
+    corrected by Patton, Politis and White (2009), from ``arch.bootstrap``; 1 for a series too
+    short to estimate it (fewer than 11 values), constant, or without correlation."""
     x = np.asarray(x, dtype=float).ravel()
     x = x[np.isfinite(x)]
-    n = len(x)
-    if n < 4:
+    if len(x) < MIN_PW_FRAMES or float(np.ptp(x)) == 0.0:
         return 1
-    x = x - x.mean()
-    var = float(x @ x) / n
-    if var <= 0:
-        return 1
-    k_n = max(5, math.ceil(math.sqrt(math.log10(n))))
-    m_max = min(math.ceil(math.sqrt(n)) + k_n, n - 1)
-    b_max = max(1, math.ceil(min(3.0 * math.sqrt(n), n / 3.0)))
-    acov = np.array([float(x[: n - k] @ x[k:]) / n for k in range(m_max + 1)])
-    rho = acov / var
-    crit = 2.0 * math.sqrt(math.log10(n) / n)
-    small = np.abs(rho[1:]) < crit  # small[k-1]: lag k insignificant
-    m_hat = m_max
-    for m in range(0, m_max - k_n + 1):  # first m after which k_n lags in a row are insignificant
-        if small[m: m + k_n].all():
-            m_hat = m
-            break
-    big_m = min(2 * max(m_hat, 1), m_max)
-    lags = np.arange(-big_m, big_m + 1)
-    w = _flat_top(lags / big_m) * acov[np.abs(lags)]
-    g = float((w * np.abs(lags)).sum())
-    d_cb = (4.0 / 3.0) * float(w.sum()) ** 2
-    if d_cb <= 0 or g == 0:
-        return 1
-    b = (2.0 * g * g / d_cb) ** (1.0 / 3.0) * n ** (1.0 / 3.0)
-    return int(min(max(1, math.ceil(b)), b_max))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        b = float(optimal_block_length(x)["circular"].iloc[0])
+    return int(max(1, math.ceil(b))) if math.isfinite(b) else 1
 
 
 def default_block(*arrays) -> int:
@@ -143,13 +120,11 @@ def default_block(*arrays) -> int:
 
 # -- resampling -----------------------------------------------------------------------------------
 def block_indices(n: int, block: int, n_boot: int, rng: np.random.Generator) -> np.ndarray:
-    """``(n_boot, n)`` frame indices of circular-block resamples: blocks of ``block`` consecutive
-    frames from uniform starts, wrapping past the last frame to the first, cut to ``n``."""
-    k = -(-n // block)
-    starts = rng.integers(0, n, size=(n_boot, k))
-    idx = (starts[:, :, None] + np.arange(block)).reshape(n_boot, k * block)[:, :n]
-    idx[idx >= n] -= n  # the wrap: starts < n and block <= n, so one subtraction suffices
-    return idx
+    """``(n_boot, n)`` frame indices of circular-block resamples (``arch.bootstrap``'s
+    CircularBlockBootstrap): blocks of ``block`` consecutive frames from uniform starts,
+    wrapping past the last frame to the first, cut to ``n``."""
+    bs = CircularBlockBootstrap(block, np.arange(n), seed=rng)
+    return np.stack([data[0][0] for data in bs.bootstrap(n_boot)])
 
 
 def _as_arrays(arrays: Sequence) -> list[np.ndarray]:
@@ -182,9 +157,8 @@ def block_bootstrap(statistic: Statistic, *arrays, block: int | None = None, n_b
     (:func:`default_block`), ``expand`` widens the percentiles for the number of blocks (see
     the module). Resamples where the statistic is undefined (NaN, e.g. no frame with moving
     objects drawn) are left out of the percentiles; fewer than two blocks give NaN bounds.
-    Seeded: the same inputs give the same interval.
-
-    scipy.stats.bootstrap has no block resampling, so the resampling is done here."""
+    Seeded: the same inputs give the same interval. The statistic is evaluated on all
+    resamples at once (in chunks), so the indices are drawn first.""" 
     arrays = _as_arrays(arrays)
     if not 0.0 < level < 1.0:
         raise AvoXaiError(f"level {level} is not a probability; give e.g. 0.95")
@@ -203,7 +177,6 @@ def block_bootstrap(statistic: Statistic, *arrays, block: int | None = None, n_b
     undefined = Interval(estimate, math.nan, math.nan, level, block, n_boot, n)
     if blocks < 2:
         return undefined
-    # our own resampling: scipy.stats.bootstrap draws single observations, never blocks
     idx = block_indices(n, block, n_boot, np.random.default_rng(seed))
     width = max(int(np.prod(a.shape[1:], dtype=int)) for a in arrays)
     step = max(1, _CHUNK_ELEMENTS // (n * width))

@@ -4,7 +4,6 @@ the expected architecture and configuration before any weight is touched."""
 
 from __future__ import annotations
 
-import hashlib
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -13,23 +12,15 @@ import numpy as np
 import torch
 
 from avo_xai import __version__
-from avo_xai._fs import atomic_file
+from avo_xai._fs import atomic_file, sha256_of
 from avo_xai.errors import CheckpointError
-from avo_xai.models.config import ARCHITECTURES, ModelConfig
-from avo_xai.models.vonet import VONet
+from avo_xai.models.vonet.config import ARCHITECTURES, ModelConfig
+from avo_xai.models.vonet.network import VONet
 
 FORMAT = "avo-xai-checkpoint"
 FORMAT_VERSION = 1
-#: how frames become network input (SPEC section 3): RGB, value / 255 - 0.5, gray replicated
+#: how frames become network input: RGB, value / 255 - 0.5, gray replicated
 NORMALISATION = {"channels": "RGB", "scale": 1.0 / 255.0, "offset": -0.5, "gray": "replicate"}
-
-
-def sha256_of(path: str | os.PathLike) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 @dataclass
@@ -149,7 +140,7 @@ def load_checkpoint(path: str | os.PathLike, arch: str | None = None) -> Checkpo
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise CheckpointError(f"{path} is not an avo-xai VO checkpoint (no '{FORMAT}' header); "
                               "train one with `avo-xai train` or import FlowNetS weights with "
-                              "avo_xai.models.flownet")
+                              "avo_xai.models.vonet.flownet")
     version = payload.get("format_version", 0)
     if not isinstance(version, int) or isinstance(version, bool):
         raise _field_error(path, "format_version", f"is {version!r}, not an integer")

@@ -1,0 +1,114 @@
+"""Model families: one registry of the ways ``--models`` names a network.
+
+A family is a prefix (``deepvo-pytorch:``, ``python:``; none for avo-xai's own checkpoints and
+zoo names), a loader that gives a :class:`~avo_xai.models.protocol.VOModel` and what results
+record of it (a checkpoint or a :class:`~avo_xai.models.protocol.ModelCard`), the files a
+spec names (which ``--out`` must keep apart from) and a short display name. Each family
+registers itself at the end of its own module; the built-in ones are listed in
+:data:`BUILTIN_FAMILIES` and imported on first use. A user adds one with
+:func:`register_family`, as a test does.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+
+from avo_xai.errors import CheckpointError
+from avo_xai.models.protocol import VOModel
+
+#: the modules of the built-in families (each calls :func:`register_family` when imported)
+BUILTIN_FAMILIES = ("avo_xai.models.vonet.family", "avo_xai.models.deepvo_pytorch", "avo_xai.models.user_module")
+
+#: a model's name names its files and folders in a result: longer stems are shortened (with a
+#: hash of the full one, so that two long names stay apart) to keep every file name legal
+MAX_STEM = 64
+
+
+@dataclass(frozen=True)
+class ModelFamily:
+    """How one kind of model is named, loaded and recorded.
+
+    ``load(spec) -> (model, card)``: the model in eval mode on the CPU and its record (one-line
+    :class:`CheckpointError` for a bad file); ``files(spec)``: the files the spec names, without
+    loading them (unparseable specs give none: the loader reports them); ``name(spec, card)``:
+    the display name (before shortening). ``prefix`` None marks the default family, which takes
+    every spec no other prefix claims."""
+
+    name: str
+    prefix: str | None
+    load: Callable[[str], tuple[VOModel, object]]
+    files: Callable[[str], list[Path]]
+    display: Callable[[str, object], str]
+    help: str = ""
+    conventions: dict = field(default_factory=dict)  # what the family's adapter implements, for cards
+
+
+_FAMILIES: dict[str, ModelFamily] = {}
+_loaded = False
+
+
+def register_family(family: ModelFamily) -> ModelFamily:
+    """Add (or replace, by name) a family; returns it, so a module can keep it as a constant."""
+    if family.prefix is not None and not family.prefix.endswith(":"):
+        raise ValueError(f"a family prefix ends with ':' (got {family.prefix!r})")
+    _FAMILIES[family.name] = family
+    return family
+
+
+def families() -> list[ModelFamily]:
+    """Every registered family (the built-in ones imported first)."""
+    global _loaded
+    if not _loaded:
+        _loaded = True
+        for module in BUILTIN_FAMILIES:
+            importlib.import_module(module)
+    return list(_FAMILIES.values())
+
+
+def family_for(spec: str) -> ModelFamily:
+    """The family whose prefix ``spec`` starts with (the longest), else the default family."""
+    found = [f for f in families() if f.prefix is not None and spec.startswith(f.prefix)]
+    if found:
+        return max(found, key=lambda f: len(f.prefix))
+    default = [f for f in families() if f.prefix is None]
+    if not default:
+        raise CheckpointError(f"--models {spec}: no model family takes it; prefixes: "
+                              f"{', '.join(f.prefix for f in families() if f.prefix)}")
+    return default[0]
+
+
+def load_model(spec: str, device: torch.device | str = "cpu") -> tuple[VOModel, object]:
+    """The model named by ``spec`` and its checkpoint or card, on ``device``, in eval mode."""
+    model, card = family_for(spec).load(spec)
+    return model.to(device).eval(), card
+
+
+def model_files(spec: str) -> list[Path]:
+    """The files ``spec`` names, without loading them."""
+    return family_for(spec).files(spec)
+
+
+def _short(stem: str) -> str:
+    if len(stem) <= MAX_STEM and not set(stem) & set("/\\\0"):
+        return stem
+    clean = "".join("_" if c in "/\\\0" else c for c in stem)
+    return f"{clean[:MAX_STEM - 9]}-{hashlib.sha256(stem.encode()).hexdigest()[:8]}"
+
+
+def display_name(spec: str, card) -> str:
+    """Short name for tables, figures and file names: the family's name for the model, each part
+    shortened to a legal file name."""
+    name = family_for(spec).display(spec, card)
+    head, sep, rest = name.partition(":")
+    return head + sep + ":".join(_short(part) for part in rest.split(":")) if sep else _short(name)
+
+
+def stem_name(prefix: str, path) -> str:
+    """``prefix:stem`` of a file (the display name most families give)."""
+    return f"{prefix}:{Path(path).stem}"

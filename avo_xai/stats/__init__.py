@@ -1,0 +1,1 @@
+"""Statistics over frames: block-bootstrap intervals and paired model differences."""
