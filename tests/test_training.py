@@ -127,6 +127,22 @@ def test_gray_windows_look_like_a_gray_camera(synth_root):
     assert torch.allclose(gray[0, :, 0] + 0.5, luma, atol=1e-6)
 
 
+def test_a_photometric_window_keeps_its_motion_and_stays_an_image(synth_root):
+    from avo_xai.training.data import Photometric
+
+    data = [load_sequence_data(synth_root, "00", (32, 104), progress=False)]
+    w = WindowSampler([data[0].n_pairs], 3, 3, 1, 0.0, seed=0).train_batches(0)[0]
+    camera = Photometric.draw(np.random.default_rng(3))
+    plain, T = make_batch(data, w)
+    seen, T_seen = make_batch(data, w, photometric=[camera])
+    assert torch.equal(T, T_seen) and not torch.equal(plain, seen)
+    assert seen.min() >= -0.5 and seen.max() <= 0.5  # still images in [0, 1], minus 0.5
+    again, _ = make_batch(data, w, photometric=[camera])
+    assert torch.equal(seen, again)  # the noise is the window's own, seeded
+    same = Photometric()
+    assert torch.equal(make_batch(data, w, photometric=[same])[0], plain)
+
+
 def test_edited_steps_show_what_their_target_says(synth_root):
     """Static, reversed and black pairs and dropped frames: the pair of each step and its target
     agree (frame t twice: no motion; (t, t-1): the inverse; black: none; a dropped frame: the

@@ -32,6 +32,9 @@ from avo_xai.cli._common import device_option, kitti_root_option, parse_seqs, re
               help="Probability of mirroring a training window (the paper uses none).")
 @click.option("--gray", type=click.FloatRange(0, 1), default=0.0, show_default=True,
               help="Probability of showing a training window in gray, as a gray camera (KITTI image_0) records it.")
+@click.option("--photometric", type=click.FloatRange(0, 1), default=0.0, show_default=True,
+              help="Probability of another camera response for a window: gamma, contrast and brightness alike "
+                   "on both frames, sensor noise on each.")
 @click.option("--skip", type=click.FloatRange(0, 1), default=0.0, show_default=True,
               help="Share of training batches whose windows take every other frame (twice the motion).")
 @click.option("--static-pairs", type=click.FloatRange(0, 1), default=0.0, show_default=True,
@@ -73,7 +76,7 @@ from avo_xai.cli._common import device_option, kitti_root_option, parse_seqs, re
 def train(arch, config_name, kitti_root, train_seqs, camera, epochs, batch_size, min_len, max_len, len_warmup, lr,
           lr_decay, threads, patience, flip, extra_seeds, input_size, eval_seqs, seed, init, skip, precision,
           ema, loss_weighting, weight_warmup, resume, device, tf32, out, static_pairs=0.0, reversed_pairs=0.0,
-          black_pairs=0.0, drop_frames=0.0, gray=0.0) -> None:
+          black_pairs=0.0, drop_frames=0.0, gray=0.0, photometric=0.0) -> None:
     """Train a VO model (Adam, random sub-sequences, early stopping on 5 % held-out data)."""
     from avo_xai.cli.synth_cmd import parse_size
     from avo_xai.errors import AvoXaiError
@@ -117,7 +120,7 @@ def train(arch, config_name, kitti_root, train_seqs, camera, epochs, batch_size,
                              init=str(init) if init else None, skip=skip, precision=precision, ema=ema,
                              loss_weighting=loss_weighting, weight_warmup=weight_warmup,
                              static_pairs=static_pairs, reversed_pairs=reversed_pairs, black_pairs=black_pairs,
-                             drop_frames=drop_frames, gray=gray)
+                             drop_frames=drop_frames, gray=gray, photometric=photometric)
     if tf32 and dev.type == "cuda":
         import torch
 

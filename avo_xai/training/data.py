@@ -216,8 +216,36 @@ def _motion(T_star: torch.Tensor, a: int, b: int) -> torch.Tensor:
 _LUMA = torch.tensor([0.299, 0.587, 0.114]).view(1, 3, 1, 1)
 
 
+@dataclass(frozen=True)
+class Photometric:
+    """A window's camera response: gamma, contrast and brightness on both frames alike, and
+    sensor noise of std ``noise`` drawn for each frame (real cameras differ from the renderer
+    in all four; the motion the pair shows does not change)."""
+
+    gamma: float = 1.0
+    contrast: float = 1.0
+    brightness: float = 0.0
+    noise: float = 0.0
+    seed: int = 0
+
+    @classmethod
+    def draw(cls, rng: np.random.Generator) -> Photometric:
+        return cls(gamma=float(np.exp(rng.uniform(np.log(0.6), np.log(1.6)))), contrast=float(rng.uniform(0.6, 1.4)),
+                   brightness=float(rng.uniform(-0.15, 0.15)), noise=float(rng.uniform(0.0, 0.03)),
+                   seed=int(rng.integers(2**31)))
+
+    def __call__(self, images: torch.Tensor) -> torch.Tensor:
+        """(N, 3, H, W) images in [0, 1] -> the same scene through this camera, in [0, 1]."""
+        x = images.clamp(0.0, 1.0) ** self.gamma
+        x = (x - 0.5) * self.contrast + 0.5 + self.brightness
+        if self.noise:
+            g = torch.Generator().manual_seed(self.seed)
+            x = x + self.noise * torch.randn(x.shape, generator=g)
+        return x.clamp(0.0, 1.0)
+
+
 def make_batch(data: list[SequenceData], windows: list[Window], flip: np.ndarray | None = None,
-               gray: np.ndarray | None = None):
+               gray: np.ndarray | None = None, photometric: list[Photometric | None] | None = None):
     """Stack windows into network input pairs (B, T, 6, H, W) (the FlowNet convention of avo-xai's
     networks) and T* (B, T, 4, 4)."""
     pairs, targets = [], []
@@ -228,6 +256,8 @@ def make_batch(data: list[SequenceData], windows: list[Window], flip: np.ndarray
         images = d.frames[idx].float().div_(255.0)
         if gray is not None and gray[k]:  # the window as a gray camera records it, replicated to RGB
             images = (images * _LUMA).sum(1, keepdim=True).expand_as(images)
+        if photometric is not None and photometric[k] is not None:
+            images = photometric[k](images)
         f = default_preprocess(images)
         p = torch.cat([f[:-1], f[1:]], dim=1)
         T = torch.stack([_motion(d.T_star, a, b) for a, b in zip(idx[:-1], idx[1:])])

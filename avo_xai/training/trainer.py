@@ -29,6 +29,7 @@ from avo_xai.models.vonet.config import ModelConfig
 from avo_xai.models.vonet.network import VONet
 from avo_xai.training.data import (
     PairEdits,
+    Photometric,
     SequenceData,
     WindowSampler,
     load_sequence_data,
@@ -56,6 +57,7 @@ class TrainSettings:
     patience: int = 6
     flip: float = 0.0  # probability of mirroring a window (0: none, as in the paper)
     gray: float = 0.0  # probability of showing a window in gray (a gray camera's frames, e.g. KITTI image_0)
+    photometric: float = 0.0  # probability of another camera response (gamma, contrast, brightness, noise)
     seed: int = 0
     threads: int | None = None
     lr_decay: bool = False  # cosine decay of the learning rate to 5 % over the epochs
@@ -363,7 +365,9 @@ def _train_epoch(run: _Run, epoch: int) -> float | None:
     for windows in bar:
         flip = run.flip_rng.random(len(windows)) < settings.flip
         gray = run.gray_rng.random(len(windows)) < settings.gray if settings.gray > 0 else None
-        pairs, T = make_batch(run.data, windows, flip if settings.flip > 0 else None, gray)
+        camera = ([Photometric.draw(run.gray_rng) if run.gray_rng.random() < settings.photometric else None
+                   for _ in windows] if settings.photometric > 0 else None)
+        pairs, T = make_batch(run.data, windows, flip if settings.flip > 0 else None, gray, camera)
         pairs, T = pairs.to(run.device), T.to(run.device)
         xi, _ = model(pairs, encoder_dtype=run.encoder_dtype)
         loss = criterion(xi, T).mean()
