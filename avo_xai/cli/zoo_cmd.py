@@ -63,4 +63,8 @@ def zoo(as_json: bool) -> None:
         click.echo(f"         trained on {r['training_data']} sequences {','.join(r['train_seqs'] or [])}, "
                    f"{r['epochs']} epochs ({r['training_minutes']} min), {_val(r)}")
         click.echo(f"         t_rel {trel}")
+        looks = r.get("input_dependence") or {}
+        for where, m in looks.items():
+            click.echo(f"         looks ({where}, state held): static pair keeps {100 * m['static_share']:.0f}%, black "
+                       f"pair {100 * m['black_share']:.0f}%, reversed pair tz {m['reversed_tz_ratio']:+.2f} of the real")
         click.echo(f"         sha256 {r['sha256']}")
