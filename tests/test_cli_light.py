@@ -43,7 +43,7 @@ def test_the_zoo_cards_describe_the_shipped_weights():
     from avo_xai.models.vonet import zoo
 
     cards = _cards()
-    assert cards is not None, "weights/cards.json is missing or stale: run avo_xai.models.vonet.zoo.write_cards()"
+    assert cards is not None, "weights/cards.json is missing or stale: run python benchmarks/zoo_cards.py"
     fresh = {r["name"]: r for r in zoo.entries()}
     for card in cards:
         for key in ("arch", "config", "sha256", "parameters", "metrics", "epochs", "training_data"):

@@ -135,6 +135,21 @@ def probe_models(models: dict, sequence, frames: range, max_frames: int = PROBE_
     return pd.concat(out, ignore_index=True)
 
 
+def input_dependence_summary(model: VOModel, places: dict[str, tuple]) -> dict[str, dict[str, float]]:
+    """The ratios of :func:`summarise` for each place (name -> (sequence, frames)), one context
+    pass each: what a model card says about whether the model looks."""
+    from avo_xai.inference.recurrent import run_context
+
+    out = {}
+    for where, (sequence, frames) in places.items():
+        frames = sorted(frames)
+        stack = FrameStack.load(sequence, range(frames[-1] + 1), tuple(model.input_size), progress=False)
+        s = summarise(probe_frames(model, stack, run_context(model, stack), frames))
+        out[where] = {k: round(float(s[k]), 4) for k in ("real_trans_m", "static_share", "black_share",
+                                                         "reversed_tz_ratio")}
+    return out
+
+
 def flag_sentences(table: pd.DataFrame) -> list[str]:
     """One sentence for each model of a probe table whose static or black pair keeps more than
     :data:`LOOK_THRESHOLD` of its real translation."""

@@ -70,43 +70,16 @@ def _paper_val_loss(prov: dict) -> float | None:
 CARDS_FILE = WEIGHTS_DIR / "cards.json"
 
 
-def input_dependence(name: str) -> dict[str, dict]:
-    """Does the shipped model look? The input-dependence ratios on built-in 07 (frames 100-140,
-    every 10th) and on the real KITTI 06 frames of the tests (frames 5-15, every 5th), state of
-    the sequence held (what ``avo-xai trust`` reports, measured once for the cards)."""
-    from avo_xai.data.builtin import ensure_builtin
-    from avo_xai.data.kitti import KittiOdometry
-    from avo_xai.inference.frames import FrameStack
-    from avo_xai.inference.recurrent import run_context
-    from avo_xai.trust.input_dependence import probe_frames, summarise
-
-    model, _ = load(name)
-    kitti = Path(__file__).resolve().parents[3] / "tests" / "data" / "kitti_mini"
-    places = {"built-in 07": (ensure_builtin(["07"], progress=False), "07", list(range(100, 141, 10)))}
-    if kitti.is_dir():
-        places["KITTI 06"] = (kitti, "06", [5, 10, 15])
-    out = {}
-    for where, (root, seq, frames) in places.items():
-        stack = FrameStack.load(KittiOdometry(root).sequence(seq), range(frames[-1] + 1), model.input_size, progress=False)
-        s = summarise(probe_frames(model, stack, run_context(model, stack), frames))
-        out[where] = {k: round(float(s[k]), 4) for k in ("real_trans_m", "static_share", "black_share", "reversed_tz_ratio")}
-    return out
-
-
-def write_cards(extra: dict[str, dict] | None = None, looks: bool = True) -> Path:
-    """Write ``weights/cards.json``: the rows of :func:`entries` (with each model's
-    input-dependence summary, and ``extra`` per model), which ``avo-xai zoo`` lists without
-    loading torch. Run it whenever the shipped weights change; the listing checks each file's
-    sha256 against it."""
+def write_cards(extra: dict[str, dict] | None = None) -> Path:
+    """Write ``weights/cards.json``: the rows of :func:`entries` with ``extra`` per model (the
+    input-dependence summary ``benchmarks/zoo_cards.py`` measures), which ``avo-xai zoo`` lists
+    without loading torch. Run it whenever the shipped weights change; the listing checks each
+    file's sha256 against it."""
     import json
 
     from avo_xai._fs import atomic_file
 
     rows = entries()
-    if looks:
-        for r in rows:
-            if r.get("installed"):
-                r["input_dependence"] = input_dependence(r["name"])
     for r in rows:
         r["file"] = Path(r["file"]).name  # beside the cards, wherever the package is installed
         r.update((extra or {}).get(r["name"], {}))
