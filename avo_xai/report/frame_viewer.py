@@ -273,14 +273,16 @@ def embedded_size(folder: str | Path) -> int:
 
 
 def viewer_section(folder: str | Path, embed: bool | None = None, report_dir: str | Path | None = None,
-                   budget: float | None = None, progress: bool = True, viewer_id: str = "frame-viewer") -> Section:
+                   budget: float | None = None, progress: bool = True, viewer_id: str = "frame-viewer",
+                   rows: tuple[list[str], dict[str, list[list[str]]]] | None = None) -> Section:
     """A report section that browses every frame's panel of a saliency result folder.
 
     ``embed``: True embeds every panel as a JPEG data URI (the report stands alone), False
     references the PNG files by paths relative to ``report_dir`` (default: the folder, where the
     report goes), None embeds when the panels fit ``budget`` bytes (default :data:`EMBED_BUDGET`)
     and references them otherwise. The current frame's rows of ``completeness.csv`` and
-    ``prediction.csv`` show under the panel. A damaged folder raises :class:`ResultError`."""
+    ``prediction.csv`` show under the panel, or ``rows`` (columns, frame -> rows as text) of the
+    analysis's own. A damaged folder raises :class:`ResultError`."""
     folder = Path(folder)
     index = read_frame_index(folder)
     budget = EMBED_BUDGET if budget is None else budget
@@ -290,7 +292,7 @@ def viewer_section(folder: str | Path, embed: bool | None = None, report_dir: st
     embedded = srcs is not None
     if srcs is None:
         srcs = _relative(folder, index, Path(report_dir) if report_dir is not None else folder)
-    columns, rows = frame_rows(folder)
+    columns, rows = rows if rows is not None else frame_rows(folder)
     order = sorted(index.maps, key=lambda n: (n != index.default_map, n == "signed"))
     data = {"frames": list(index.frames), "default_map": index.default_map, "map_order": order,
             "maps": {n: {"label": MAP_LABELS.get(n, n), "srcs": srcs[n]} for n in index.maps},
