@@ -57,7 +57,9 @@ def test_tolerance_raises_steps_until_met(tiny_checkpoints, mini_stack):
     ctx = compute_context(engine.model, mini_stack)
     images = mini_stack.images(2, 4)
     fa = engine.attribute_frame(images[0:1], images[1:2], ctx.state_before(3), 3)
-    assert fa.steps > 4 and (fa.completeness <= 0.002 or fa.steps == 512)
+    # the nested rule's levels: 4, 12, 36, 108, 324 (the next, 972, passes --max-steps)
+    assert fa.steps in (12, 36, 108, 324) and (fa.quadrature_error <= 0.002 or fa.steps == 324)
+    assert fa.gradient_evaluations == fa.steps  # every level reused, nothing recomputed
 
 
 def test_context_equals_running_the_prefix_by_hand(tiny_checkpoints, mini_stack):

@@ -197,8 +197,8 @@ def test_tolerance_bounds_the_quadrature_error(tiny_checkpoints, kitti_mini):
     result = SequenceExplainer(model, ckpt, AttributionSettings(steps=2, tolerance=5e-3, max_steps=256)).explain(
         st, range(2, 4), progress=False)
     for fa in result.frames:
-        assert fa.steps > 2 and np.isfinite(fa.quadrature_error)
-        assert (fa.quadrature_error <= 5e-3 and fa.completeness <= 5e-3) or fa.steps == 256
+        assert fa.steps > 4 and np.isfinite(fa.quadrature_error)
+        assert fa.quadrature_error <= 5e-3 or fa.steps == 108  # the last level within --max-steps
     plain = SequenceExplainer(model, ckpt, AttributionSettings(steps=8)).explain(st, range(2, 3), progress=False)
     assert np.isnan(plain.frames[0].quadrature_error)
 

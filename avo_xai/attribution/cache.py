@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from avo_xai.attribution.quadrature import rule_identity
 from avo_xai.attribution.result import FrameAttribution
 
 # 2: the engine integrates after the first convolution (float32 rounding differs)
@@ -77,6 +78,9 @@ class AttributionCache:
             # the loss target reads it, and a model's card may take it from a file of its own
             "target_cov": _array_hash(getattr(engine.ckpt, "target_cov", None)),
         }
+        rule = rule_identity(getattr(s, "resolved_rule", "gausslegendre"))
+        if rule is not None:  # the rule and its points (the default rule's keys predate the choice)
+            ident["rule"] = rule
         return hashlib.sha256(json.dumps(ident, sort_keys=True).encode()).hexdigest()[:24]
 
     @staticmethod

@@ -42,6 +42,7 @@ from avo_xai.attribution.explained import (
     step_bytes,
     steps_per_batch,
 )
+from avo_xai.attribution.quadrature import RULES, rule_for
 from avo_xai.attribution.methods import (
     FrameProblem,
     IntegratedGradientsMethod,
@@ -80,8 +81,12 @@ class AttributionSettings:
     compile: bool = False  # torch.compile of the frozen encoder (on CPUs no faster than eager
     # channels_last, and slow to compile cold: see the README's performance section)
     seed: int = 0
+    rule: str = "auto"  # gausslegendre, nested (attribution.quadrature: levels that reuse every evaluation
+    # and estimate their error), or auto: nested with a tolerance, Gauss-Legendre without
 
     def __post_init__(self) -> None:
+        if self.rule not in ("auto", *RULES):
+            raise AvoXaiError(f"rule {self.rule!r}: give auto or one of {', '.join(RULES)}")
         if self.tolerance is not None and not (0.0 <= float(self.tolerance) <= 1.0):  # NaN fails too
             raise AvoXaiError(f"--tolerance {self.tolerance}: give a relative error between 0 and 1, e.g. 0.01")
         if self.steps < 2:
@@ -98,6 +103,13 @@ class AttributionSettings:
     @property
     def target_name(self) -> str | None:
         return target_name(self.target)
+
+    @property
+    def resolved_rule(self) -> str:
+        """The rule IG integrates with: ``rule``, where ``auto`` is nested with a tolerance."""
+        if self.rule != "auto":
+            return self.rule
+        return "nested" if self.tolerance is not None else "gausslegendre"
 
     @property
     def baseline_name(self) -> str | None:
@@ -238,7 +250,7 @@ class SequenceExplainer:
                  if getattr(self.method, "completeness", False) else float("nan"))
         result = FrameAttribution(frame=frame, prev=a_prev.numpy().astype(np.float32),
                                   cur=a_cur.numpy().astype(np.float32), f_input=f_x, f_baseline=f_b, delta=delta,
-                                  steps=self.settings.steps)
+                                  steps=self.settings.steps, gradient_evaluations=fn.gradient_evaluations)
         self._extras.update(problem.extras)
         if not (np.isfinite(result.prev).all() and np.isfinite(result.cur).all()):
             raise NumericalError(f"{self.name}: {self.method_name} attribution of frame {frame} holds NaN; try "
@@ -256,6 +268,81 @@ class SequenceExplainer:
                                                           method="gausslegendre", internal_batch_size=batch)
         return torch.cat([a_prev, a_cur], dim=1)[0]
 
+    def _gradient_sum(self, prev, cur, bp, bc, fn, T_star, state, alphas, weights, batch, z=None):
+        """sum_i weights_i * grad F(b + alphas_i (x - b)): in the stem's output space (fast path,
+        (1, C, h, w)) or per image ((1, 3, H, W) twice). captum's IG takes no points of our own,
+        so the nested rule sums the gradients here, ``batch`` points a call."""
+        def column(v, like):
+            return torch.as_tensor(v, dtype=like.dtype, device=like.device).view(-1, *[1] * (like.dim() - 1))
+
+        if self.fast:
+            z_x, z_b = z[0], z[1]
+            total = torch.zeros_like(z_x)
+            for k in range(0, len(alphas), batch):
+                a = column(alphas[k:k + batch], z_x)
+                zz = (z_b + a * (z_x - z_b)).requires_grad_(True)
+                rows = len(a)
+                h, c = (t.expand(rows, *t.shape[1:]).contiguous() for t in state)
+                t_star = None if T_star is None else T_star.expand(rows, *T_star.shape[1:])
+                (grad,) = torch.autograd.grad(self._forward(zz, h, c, t_star).sum(), zz)
+                total += (column(weights[k:k + batch], grad) * grad).sum(0, keepdim=True)
+            return total
+        totals = [torch.zeros_like(prev), torch.zeros_like(cur)]
+        for k in range(0, len(alphas), batch):
+            a = column(alphas[k:k + batch], prev)
+            p = (bp + a * (prev - bp)).requires_grad_(True)
+            q = (bc + a * (cur - bc)).requires_grad_(True)
+            grads = torch.autograd.grad(fn(p, q).sum(), (p, q))
+            for i, g in enumerate(grads):
+                totals[i] += (column(weights[k:k + batch], g) * g).sum(0, keepdim=True)
+        return totals
+
+    def _pull_back(self, total, n, prev, cur, bp, bc, z=None) -> torch.Tensor:
+        """The attribution (6, H, W) of a gradient sum over ``n`` points."""
+        if self.fast:
+            pair, base = z[2], z[3]
+            return ((pair - base) * self.step.stem_input_gradient(total / n, pair.shape))[0].detach().cpu()
+        return torch.cat([(prev - bp) * total[0] / n, (cur - bc) * total[1] / n], dim=1)[0].detach().cpu()
+
+    def _attribute_nested(self, prev, cur, bp, bc, fn, f_x, f_b, T_star, state, frame, z, t0) -> FrameAttribution:
+        """IG by the nested midpoint rule: one level of at least ``steps`` points, or with a
+        tolerance the levels from the first up, each reusing the last, until the estimated error
+        of the maps is within it (or the next level would pass ``max_steps``)."""
+        s, rule = self.settings, rule_for(self.settings.resolved_rule)
+        level = 0 if s.tolerance is not None else rule.level_for(s.steps)
+        total, evaluations, coarse = None, 0, None
+        for k in range(level + 1):  # the levels below the one asked for are its points too
+            a, w = rule.new_nodes(k)
+            part = self._gradient_sum(prev, cur, bp, bc, fn, T_star, state, a, w, s.internal_batch or self.auto_batch, z)
+            total = part if total is None else (
+                total + part if self.fast else [t + p for t, p in zip(total, part)])
+            evaluations += len(a)
+            if k == level - 1:  # the level below comes free, and with it the error estimate
+                coarse = self._pull_back(total, rule.level_size(k), prev, cur, bp, bc, z)
+        attr = self._pull_back(total, rule.level_size(level), prev, cur, bp, bc, z)
+        estimate = float("nan") if coarse is None else rule.estimate(attr.double().numpy(), coarse.double().numpy())
+        # the tolerance bounds the estimated error of the maps; completeness (a sum, ill-conditioned
+        # where F(x) - F(b) is small) is reported and warned about, not iterated on
+        while s.tolerance is not None:
+            if estimate <= s.tolerance or rule.level_size(level + 1) > s.max_steps:
+                break
+            level += 1
+            a, w = rule.new_nodes(level)
+            part = self._gradient_sum(prev, cur, bp, bc, fn, T_star, state, a, w, s.internal_batch or self.auto_batch, z)
+            total = total + part if self.fast else [t + p for t, p in zip(total, part)]
+            evaluations += len(a)
+            coarse, attr = attr, self._pull_back(total, rule.level_size(level), prev, cur, bp, bc, z)
+            estimate = rule.estimate(attr.double().numpy(), coarse.double().numpy())
+        result = FrameAttribution(frame=frame, prev=attr[:3].numpy().astype(np.float32),
+                                  cur=attr[3:].numpy().astype(np.float32), f_input=f_x, f_baseline=f_b,
+                                  delta=float(attr.double().sum()) - (f_x - f_b), steps=rule.level_size(level),
+                                  quadrature_error=estimate, gradient_evaluations=evaluations)
+        if not (np.isfinite(result.prev).all() and np.isfinite(result.cur).all()):
+            raise NumericalError(f"{self.name}: attribution of frame {frame} holds NaN; try another --baseline or "
+                                 "target")
+        result.seconds = time.perf_counter() - t0
+        return result
+
     def _attribute_frame(self, prev, cur, state, frame, T_star, steps, reference, baselines) -> FrameAttribution:
         s = self.settings
         steps = steps or s.steps
@@ -270,14 +357,17 @@ class SequenceExplainer:
             fn = self.function(state, T_star, reference)
             f_x, f_b = fn.value(prev, cur), fn.value(bp, bc)
             z = None
-        previous = None
+        if s.resolved_rule == "nested":
+            return self._attribute_nested(prev, cur, bp, bc, fn, f_x, f_b, T_star, state, frame, z, t0)
+        previous, evaluations = None, 0
         while True:
             batch = divisor_at_most(steps, s.internal_batch or self.auto_batch)
             attr = self._integrate(prev, cur, bp, bc, fn, T_star, state, steps, batch, z).detach().cpu()
+            evaluations += steps  # one forward+backward of the pair per point, every round counted
             delta = float(attr.double().sum()) - (f_x - f_b)
             result = FrameAttribution(frame=frame, prev=attr[:3].numpy().astype(np.float32),
                                       cur=attr[3:].numpy().astype(np.float32), f_input=f_x,
-                                      f_baseline=f_b, delta=delta, steps=steps)
+                                      f_baseline=f_b, delta=delta, steps=steps, gradient_evaluations=evaluations)
             if not (np.isfinite(result.prev).all() and np.isfinite(result.cur).all()):
                 raise NumericalError(f"{self.name}: attribution of frame {frame} holds NaN; try another "
                                      "--baseline or target")

@@ -67,6 +67,7 @@ class ExplainedFunction:
             raise AvoXaiError(f"an explained function steps through at least one pair, not {self.steps}")
         self._n_state = len(state_tensors(self.state))
         self._device = device_of(self.model)
+        self.gradient_evaluations = 0  # rows evaluated with gradients flowing to an input
 
     @property
     def n_images(self) -> int:
@@ -83,6 +84,8 @@ class ExplainedFunction:
         if len(images) != self.n_images:
             raise AvoXaiError(f"the explained function takes {self.n_images} images, got {len(images)}")
         batch = len(images[0])
+        if torch.is_grad_enabled() and any(v.requires_grad for v in inputs):
+            self.gradient_evaluations += batch
         if memory:
             state = rebuild_state(self.state, tuple(memory[:self._n_state]))
             reference = memory[self._n_state] if len(memory) > self._n_state else None

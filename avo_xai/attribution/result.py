@@ -31,6 +31,7 @@ class FrameAttribution:
     seconds: float = 0.0
     quadrature_error: float = float("nan")  # rel. L2 of the n- against the n/2-step result, where
     # --tolerance asked for it (NaN: not estimated)
+    gradient_evaluations: int = 0  # forward+backward passes of the pair, every round included (0: not counted)
     cached: bool = field(default=False, compare=False)  # read from the attribution cache (not saved)
 
     @property
@@ -64,7 +65,8 @@ class FrameAttribution:
         np.savez_compressed(path, prev=(self.prev / scale).astype(np.float16),
                             cur=(self.cur / scale).astype(np.float16), scale=np.float64(scale),
                             scalars=np.array([self.frame, self.f_input, self.f_baseline, self.delta,
-                                              self.steps, self.seconds, self.quadrature_error], np.float64))
+                                              self.steps, self.seconds, self.quadrature_error,
+                                              self.gradient_evaluations], np.float64))
 
     @classmethod
     def load(cls, path: Path) -> FrameAttribution:
@@ -78,12 +80,13 @@ class FrameAttribution:
         except (OSError, ValueError, KeyError, TypeError, EOFError, zipfile.BadZipFile) as err:
             raise ResultError(f"{path} is not a readable attribution frame ({type(err).__name__}); delete it "
                               "and rerun avo-xai saliency") from None
-        if s.shape not in ((6,), (7,)) or prev.shape != cur.shape or prev.ndim != 3:
+        if s.shape not in ((6,), (7,), (8,)) or prev.shape != cur.shape or prev.ndim != 3:
             raise ResultError(f"{path} is not an attribution frame of avo-xai (scalars {s.shape}, maps "
                               f"{prev.shape} and {cur.shape}); delete it and rerun avo-xai saliency")
         return cls(frame=int(s[0]), prev=prev, cur=cur, f_input=float(s[1]), f_baseline=float(s[2]),
                    delta=float(s[3]), steps=int(s[4]), seconds=float(s[5]),
-                   quadrature_error=float(s[6]) if len(s) > 6 else float("nan"))
+                   quadrature_error=float(s[6]) if len(s) > 6 else float("nan"),
+                   gradient_evaluations=int(s[7]) if len(s) > 7 and np.isfinite(s[7]) else 0)
 
 
 class StoredFrames(Sequence):
@@ -154,7 +157,8 @@ class AttributionResult:
         return pd.DataFrame([{"model": self.model, "method": self.method, "frame": f.frame, "F(x)": f.f_input,
                               "F(baseline)": f.f_baseline, "sum(attr)": f.f_input - f.f_baseline + f.delta,
                               "covered_share": f.covered_share, "completeness": f.completeness,
-                              "quadrature_error": f.quadrature_error, "steps": f.steps, "seconds": f.seconds}
+                              "quadrature_error": f.quadrature_error, "steps": f.steps,
+                              "gradient_evaluations": f.gradient_evaluations, "seconds": f.seconds}
                              for f in self.frames])
 
     def saliency_stack(self, which: str = "combined") -> np.ndarray:

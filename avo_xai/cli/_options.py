@@ -43,8 +43,9 @@ def ig_options(fn):
         click.option("--steps", type=click.IntRange(2, 4096), default=50, show_default=True,
                      help="Integration steps (Gauss-Legendre)."),
         click.option("--tolerance", type=click.FloatRange(0, 1), default=None, callback=_finite,
-                     help="Double the steps until both the completeness error and the quadrature error "
-                          "(n against n/2 steps) are at most this (max --max-steps)."),
+                     help="Integrate by the nested midpoint rule (4, 12, 36, ... points, each level reusing the "
+                          "last) until the estimated relative error of the maps is at most this (max --max-steps; "
+                          "--steps is then not used)."),
         click.option("--max-steps", type=click.IntRange(2, 8192), default=400, show_default=True),
         click.option("--no-cache", is_flag=True, help="Recompute even if cached attributions exist."),
     ]):

@@ -21,20 +21,22 @@ from avo_xai.cli._common import (
 
 
 def tolerance_sentence(comp, settings) -> str:
-    """What --tolerance achieved on a run's frames: bounded, or where --max-steps stopped first."""
+    """What --tolerance achieved on a run's frames: the estimated error of the maps bounded, or
+    where --max-steps stopped the nested rule's refinement first."""
     tol = settings.tolerance
-    q, c = comp["quadrature_error"], comp["completeness"]
-    met = (c <= tol) & (q <= tol)  # a quadrature error that was not estimated (NaN) is not a bound
-    worst_q = q.max() if q.notna().any() else float("nan")
+    q = comp["quadrature_error"]
+    met = q <= tol  # an error that was not estimated (NaN) is not a bound
+    worst = q.max() if q.notna().any() else float("nan")
+    evals = f", {comp['gradient_evaluations'].mean():.1f} gradient evaluations a frame"
     if met.all():
-        return (f"--tolerance {tol:g} bounded both the completeness error and the quadrature error on every "
-                f"frame (n against n/2 steps; worst {worst_q:.2g}, completeness worst {c.max():.2g})")
+        return (f"--tolerance {tol:g} bounded the estimated error of the maps on every frame (nested midpoint "
+                f"rule; worst {worst:.2g}{evals})")
     unestimated = int(q.isna().sum())
-    why = (f"; the quadrature error could not be estimated on {unestimated} (--max-steps {settings.max_steps} "
-           f"left no room to double --steps {settings.steps})" if unestimated else "")
+    why = (f"; the error could not be estimated on {unestimated} (--max-steps {settings.max_steps} leaves no room for "
+           "a second level of the nested rule, 12 points)" if unestimated else "")
     return (f"warning: --tolerance {tol:g} was NOT reached on {int((~met).sum())} of {len(comp)} frames: --max-steps "
-            f"{settings.max_steps} stopped the doubling first (worst completeness {c.max():.2g}, worst quadrature "
-            f"error {worst_q:.2g}){why}; raise --max-steps or the tolerance")
+            f"{settings.max_steps} stopped the refinement first (worst estimated error {worst:.2g}{evals}){why}; "
+            "raise --max-steps or the tolerance")
 
 
 @click.command()
@@ -117,6 +119,9 @@ def _saliency_of(seq_id, source, loaded, settings, runner, dev, frame_range, cam
         comp = res.completeness_table()
         c, cover = comp["completeness"], comp["covered_share"]
         quality = f", completeness median {c.median():.3f}, max {c.max():.3f}" if res.method == "ig" else ""
+        evals = comp["gradient_evaluations"]
+        if (evals > 0).any():
+            quality += f", {evals.mean():.1f} gradient evaluations a frame"
         computed = sum(len(s["computed"]) for s in run.shards if s["model"] == name)
         click.echo(f"{name}: {len(res.frames)} frames by {res.method} ({computed} computed) in "
                    f"{run.seconds[name]:.1f} s ({run.seconds[name] / len(res.frames):.2f} s/frame){quality}; "
