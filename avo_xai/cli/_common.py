@@ -76,7 +76,9 @@ kitti_root_option = click.option(
 models_option = click.option(
     "--models", default="avo,deepvo", show_default=True,
     help="Comma-separated zoo names (avo, deepvo), avo-xai checkpoint paths, deepvo-pytorch:PATH[:HxW] "
-         "(a DeepVO-pytorch state_dict; default 184x608) or python:FILE.py[:FACTORY] (your own module: "
+         "(a DeepVO-pytorch state_dict; default 184x608), monodepth2:DIR[:HxW] (a monodepth2 weights "
+         "folder with pose_encoder.pth and pose.pth; default 192x640), sc-sfmlearner:FILE[:HxW] (an "
+         "SC-SfMLearner pose checkpoint; default 256x832) or python:FILE.py[:FACTORY] (your own module: "
          "the file is imported, which runs it; load only files you trust).")
 device_option = click.option(
     "--device", default="auto", show_default=True, metavar="DEVICE",

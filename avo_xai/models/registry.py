@@ -23,7 +23,8 @@ from avo_xai.errors import CheckpointError
 from avo_xai.models.protocol import VOModel
 
 #: the modules of the built-in families (each calls :func:`register_family` when imported)
-BUILTIN_FAMILIES = ("avo_xai.models.vonet.family", "avo_xai.models.deepvo_pytorch", "avo_xai.models.user_module")
+BUILTIN_FAMILIES = ("avo_xai.models.vonet.family", "avo_xai.models.deepvo_pytorch", "avo_xai.models.user_module",
+                    "avo_xai.models.families")  # the package imports each of its modules
 
 #: a model's name names its files and folders in a result: longer stems are shortened (with a
 #: hash of the full one, so that two long names stay apart) to keep every file name legal
