@@ -110,11 +110,12 @@ def builtin_sequence():
 def frames(n: int, size, seed: int = 0) -> torch.Tensor:
     """n+1 consecutive frames (1, 3, H, W) each: built-in sequence 07 from frame 100 if it can be
     had, else noise."""
-    from avo_xai.data.frames import to_model_input
+    from avo_xai.data.frames import resize_rgb
 
     seq = builtin_sequence()
-    if seq is not None:
-        return torch.stack([torch.from_numpy(to_model_input(seq.load_rgb(100 + k), size)) for k in range(n + 1)])
+    if seq is not None:  # network input of avo-xai's own models: RGB in [0, 1] minus 0.5
+        return torch.stack([torch.from_numpy(resize_rgb(seq.load_rgb(100 + k), size).transpose(2, 0, 1)
+                                             .astype(np.float32) / 255.0 - 0.5) for k in range(n + 1)])
     g = torch.Generator().manual_seed(seed)
     return torch.rand(n + 1, 3, *size, generator=g) - 0.5
 
