@@ -518,6 +518,8 @@ def parse_args(argv=None):
                     "about a minute on two cores; writes nothing unless --json or --md")
     ap.add_argument("--json", default=None, help="default benchmarks/results/ig_bench.json (none with --quick)")
     ap.add_argument("--md", default=None, help="default benchmarks/results/ig_bench.md (none with --quick)")
+    ap.add_argument("--accuracy", action="store_true", help="instead: the evaluations each rule needs for 1 %% and "
+                    "0.5 %% of float64 IG and what --tolerance 0.01 spends (benchmarks/ig_accuracy.py; its options)")
     ap.add_argument("--child", choices=["naive", "engine"], help=argparse.SUPPRESS)
     ap.add_argument("--out", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -536,6 +538,11 @@ def stage(t_start: float, what: str) -> None:
 
 
 def main() -> int:
+    if "--accuracy" in sys.argv[1:]:  # accuracy per evaluation: benchmarks/ig_accuracy.py with the other options
+        sys.path.insert(0, str(Path(__file__).resolve().parent))
+        import ig_accuracy
+
+        return ig_accuracy.main([a for a in sys.argv[1:] if a != "--accuracy"])
     args = parse_args()
     if args.child:
         child(args)
