@@ -15,6 +15,7 @@ from __future__ import annotations
 from collections import Counter
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import numpy as np
 import pandas as pd
@@ -22,7 +23,7 @@ import torch
 from scipy.integrate import trapezoid
 
 from avo_xai.errors import AvoXaiError, NumericalError
-from avo_xai.trust.road import RoadFills, _anchored_fill, _impute
+from avo_xai.trust.road import RoadFills, _impute, _one_blas_thread
 
 #: ``(prev, cur) -> F``: (B, 3, H, W) images in [0, 1] each -> (B,) target values, e.g. an
 #: :class:`~avo_xai.attribution.explained.ExplainedFunction` of one frame.
@@ -60,6 +61,17 @@ def evaluate_pairs(forward: PairForward, prev: np.ndarray, cur: np.ndarray, batc
 
 # -- patches -----------------------------------------------------------------------------------
 
+@lru_cache(maxsize=8)
+def _patch_labels(height: int, width: int, patch: int) -> np.ndarray:
+    """(2, H, W) patch index of every pixel (read-only: shared by every mask of the grid)."""
+    r = np.arange(height)[:, None] // patch
+    c = np.arange(width)[None, :] // patch
+    one = r * -(-width // patch) + c
+    labels = np.stack([one, one + -(-height // patch) * -(-width // patch)])
+    labels.flags.writeable = False
+    return labels
+
+
 @dataclass(frozen=True)
 class PatchGrid:
     """Square patches of ``patch`` px tiling both images of a pair (edge patches may be smaller).
@@ -89,22 +101,19 @@ class PatchGrid:
 
     def labels(self) -> np.ndarray:
         """(2, H, W) index of the patch of every pixel of the pair."""
-        r = np.arange(self.height)[:, None] // self.patch
-        c = np.arange(self.width)[None, :] // self.patch
-        one = r * self.cols + c
-        return np.stack([one, one + self.per_image])
+        return _patch_labels(self.height, self.width, self.patch).copy()
 
     def relevance(self, attr: np.ndarray, by: str = "signed") -> np.ndarray:
         """(n,) relevance of each patch of a (2, 3, H, W) attribution: the sum of the attribution
         (``signed``: what IG's completeness is about) or of its magnitude (``abs``: unsigned maps)."""
         per_pixel = attr.sum(1) if by == "signed" else np.abs(attr).sum(1)
-        return np.bincount(self.labels().ravel(), weights=per_pixel.ravel().astype(np.float64), minlength=self.n)
+        return np.bincount(_patch_labels(self.height, self.width, self.patch).ravel(), weights=per_pixel.ravel().astype(np.float64), minlength=self.n)
 
     def mask(self, chosen: np.ndarray) -> np.ndarray:
         """(2, H, W) True on the pixels of the patches ``chosen``."""
         selected = np.zeros(self.n, bool)
         selected[np.asarray(chosen, dtype=np.int64)] = True
-        return selected[self.labels()]
+        return selected[_patch_labels(self.height, self.width, self.patch)]
 
 
 def patch_order(relevance: np.ndarray, order: str, rng: np.random.Generator | None = None) -> np.ndarray:
@@ -222,35 +231,103 @@ def _removed(grid: PatchGrid, ordering: np.ndarray, count: int, kind: str) -> np
     return changed if kind == "deletion" else ~changed
 
 
-def _perturbed_pairs(x: np.ndarray, b: np.ndarray, grid: PatchGrid, ordering: np.ndarray, counts: np.ndarray,
-                     kind: str, replacement: str, sigma: float, rng: np.random.Generator,
-                     fills: RoadFills | None = None):
-    """The pairs (P, 2, 3, H, W) along one curve, and which points are defined (P,). ROAD's
-    imputed values come from ``fills`` (shared between the curves of a frame) when given."""
-    images = np.empty((len(counts), *x.shape), np.float32)
-    defined = np.ones(len(counts), bool)
+# -- the pairs of a frame's curves, batched --------------------------------------------------------
+
+class _PairQueue:
+    """The perturbed pairs of a frame's curves, evaluated ``batch`` at a time whatever curve they
+    belong to. A pair that is a function of its mask alone (plain replacement, or nothing removed)
+    is keyed by the mask and evaluated once: the ends of every curve, deletion in one order and
+    insertion in the reverse one, and the random orders of every method are the same pairs."""
+
+    def __init__(self, forward: PairForward, shape: tuple[int, ...], batch: int) -> None:
+        self.forward, self.batch = forward, batch
+        self.prev = np.empty((batch, *shape[1:]), np.float32)
+        self.cur = np.empty((batch, *shape[1:]), np.float32)
+        self.pending: list[int] = []  # slots of the buffered pairs, in buffer order
+        self.values: list[float] = []
+        self.keys: dict[bytes, int] = {}
+
+    def keyed(self, key: bytes, make: Callable[[], np.ndarray]) -> int:
+        """The slot of the pair with this key, queueing ``make()`` (2, 3, H, W) if it is new."""
+        slot = self.keys.get(key)
+        if slot is None:
+            slot = self.keys[key] = self.add(make())
+        return slot
+
+    def add(self, pair: np.ndarray) -> int:
+        """Queue a (2, 3, H, W) pair; its value will be in ``values[slot]`` after :meth:`flush`."""
+        slot = len(self.values)
+        self.values.append(float("nan"))
+        k = len(self.pending)
+        self.prev[k], self.cur[k] = pair[0], pair[1]
+        self.pending.append(slot)
+        if len(self.pending) == self.batch:
+            self.flush()
+        return slot
+
+    def flush(self) -> None:
+        k = len(self.pending)
+        if not k:
+            return
+        for slot, v in zip(self.pending, evaluate_pairs(self.forward, self.prev[:k], self.cur[:k], self.batch)):
+            self.values[slot] = float(v)
+        self.pending = []
+
+
+@dataclass
+class _CurveRun:
+    """One curve of one ordering: what it needs and, once queued, the slot of each point (-1:
+    undefined)."""
+
+    kind: str
+    replacement: str
+    ordering: np.ndarray
+    seed: tuple  # ROAD's noise: (seed, kind index, replacement index, order index, run)
+    slots: np.ndarray | None = None
+
+
+def _mask_key(removed: np.ndarray) -> bytes:
+    return np.packbits(removed).tobytes()
+
+
+def _queue_plain(queue: _PairQueue, x: np.ndarray, b: np.ndarray, grid: PatchGrid, run: _CurveRun,
+                 counts: np.ndarray) -> None:
+    slots = np.empty(len(counts), np.int64)
     for p, c in enumerate(counts):
-        removed = _removed(grid, ordering, c, kind)
-        if replacement == "plain":
-            images[p] = np.where(removed[:, None], b, x)
-        elif not (~removed).any():  # ROAD: nothing left to impute from
-            defined[p] = False
-            images[p] = b
-        else:
-            for i in range(2):
-                fill = ((lambda r, i=i: fills(i, r)) if fills is not None
-                        else (lambda r, i=i: _anchored_fill(x[i], r, grid.patch)))
-                images[p, i] = _impute(x[i], removed[i], sigma, rng, b[i], fill)
-    return images, defined
+        removed = _removed(grid, run.ordering, c, run.kind)
+        slots[p] = queue.keyed(_mask_key(removed), lambda removed=removed: np.where(removed[:, None], b, x))
+    run.slots = slots
 
 
-def _curve_values(forward: PairForward, x: np.ndarray, b: np.ndarray, grid: PatchGrid, ordering: np.ndarray,
-                  counts: np.ndarray, kind: str, replacement: str, sigma: float, rng: np.random.Generator,
-                  batch: int, fills: RoadFills | None = None) -> np.ndarray:
-    images, defined = _perturbed_pairs(x, b, grid, ordering, counts, kind, replacement, sigma, rng, fills)
-    values = np.full(len(counts), np.nan)
-    values[defined] = evaluate_pairs(forward, images[defined, 0], images[defined, 1], batch)
-    return values
+def _imputed_points(grid: PatchGrid, run: _CurveRun, counts: np.ndarray):
+    """(point, removed) of the points of a ROAD run that impute something, in order."""
+    for p, c in enumerate(counts):
+        removed = _removed(grid, run.ordering, c, run.kind)
+        if removed.any() and (~removed).any():
+            yield p, removed
+
+
+def _queue_road(queue: _PairQueue, x: np.ndarray, b: np.ndarray, grid: PatchGrid, run: _CurveRun, counts: np.ndarray,
+                sigma: float, fills: RoadFills, done: Callable[[], None]) -> None:
+    """ROAD's points of one run: the noise is drawn from the run's own generator point after
+    point, as if the run were imputed alone."""
+    rng = np.random.default_rng(list(run.seed))
+    slots = np.full(len(counts), -1, np.int64)
+    for p, c in enumerate(counts):
+        removed = _removed(grid, run.ordering, c, run.kind)
+        if not (~removed).any():  # nothing left to impute from: undefined
+            continue
+        if not removed.any():  # nothing imputed, no noise drawn: the pair x itself
+            slots[p] = queue.keyed(_mask_key(removed), lambda: x)
+            continue
+        pair = np.stack([_impute(x[i], removed[i], sigma, rng, b[i], lambda r, i=i: fills(i, r)) for i in range(2)])
+        slots[p] = queue.add(pair)
+        done()
+    run.slots = slots
+
+
+#: ``(done, total)``: ROAD pairs of the frame imputed so far, of all it imputes.
+ImputationProgress = Callable[[int, int], None]
 
 
 def faithfulness_of_frame(forward: PairForward, prev, cur, base_prev, base_cur, attr_prev, attr_cur,
@@ -268,48 +345,106 @@ def faithfulness_of_frame(forward: PairForward, prev, cur, base_prev, base_cur, 
     and ROAD's noise of std ``sigma`` is seeded from ``seed`` and the curve. ROAD imputes each
     image from its own known pixels; an image with none left (all its patches removed while the
     other still has some) takes the baseline, and the point where neither has any is undefined
-    (NaN: ROAD deletion stops at the last point below 100%, ROAD insertion starts above 0%)."""
-    names = ("prev", "cur", "base_prev", "base_cur", "attr_prev", "attr_cur")
-    arrays = [_as_image(a, n) for a, n in zip((prev, cur, base_prev, base_cur, attr_prev, attr_cur), names)]
-    if len({a.shape for a in arrays}) != 1:
-        shapes = ", ".join(f"{n} {a.shape}" for n, a in zip(names, arrays))
-        raise AvoXaiError(f"images, baselines and attributions differ in shape ({shapes}); pass all six at the "
-                          "model's input size")
-    x, b, attr = np.stack(arrays[:2]), np.stack(arrays[2:4]), np.stack(arrays[4:])
-    if not np.all(np.isfinite(attr)):
-        raise NumericalError(f"the attribution of frame {frame} holds NaN or infinity; recompute it")
+    (NaN: ROAD deletion stops at the last point below 100%, ROAD insertion starts above 0%).
+    ``batch``: pairs a forward call. :func:`faithfulness_of_maps` does several maps of the frame
+    at once."""
+    return faithfulness_of_maps(forward, prev, cur, base_prev, base_cur, {"": (attr_prev, attr_cur, by)}, frame,
+                                patch=patch, steps=steps, kinds=kinds, orders=orders, replacements=replacements,
+                                n_random=n_random, sigma=sigma, seed=seed, batch=batch)[""]
+
+
+def faithfulness_of_maps(forward: PairForward, prev, cur, base_prev, base_cur,
+                         maps: Mapping[str, tuple], frame: int = 0, *, patch: int = 8, steps: int = 20,
+                         kinds: Sequence[str] = KINDS, orders: Sequence[str] = ORDERS,
+                         replacements: Sequence[str] = REPLACEMENTS, n_random: int = 5, sigma: float = 0.01,
+                         seed: int = 0, batch: int = 32,
+                         on_imputation: ImputationProgress | None = None) -> dict[str, FaithfulnessCurves]:
+    """:func:`faithfulness_of_frame` of several maps of one frame (name -> (attr_prev, attr_cur,
+    by)), each exactly as if computed alone, at a fraction of the forwards: the random orders do
+    not depend on the map, so their curves are computed once for all; every distinct plain pair
+    is evaluated once (deletion in one order is insertion in the reverse order); the pairs of all
+    curves go through ``forward`` ``batch`` at a time, and ROAD's masks are solved once per frame.
+    ``on_imputation(done, total)`` follows ROAD's imputation (the costly part)."""
+    names = ("prev", "cur", "base_prev", "base_cur")
+    images = [_as_image(a, n) for a, n in zip((prev, cur, base_prev, base_cur), names)]
+    x, b = np.stack(images[:2]), np.stack(images[2:4])
+    attrs, ranking = {}, {}
+    for name, (attr_prev, attr_cur, by) in maps.items():
+        arrays = [*images, _as_image(attr_prev, "attr_prev"), _as_image(attr_cur, "attr_cur")]
+        if len({a.shape for a in arrays}) != 1:
+            shapes = ", ".join(f"{n} {a.shape}" for n, a in zip((*names, "attr_prev", "attr_cur"), arrays))
+            raise AvoXaiError(f"images, baselines and attributions differ in shape ({shapes}); pass all six at the "
+                              "model's input size")
+        attrs[name] = np.stack(arrays[4:])
+        if not np.all(np.isfinite(attrs[name])):
+            raise NumericalError(f"the attribution of frame {frame} holds NaN or infinity; recompute it")
+        ranking[name] = by
     if patch < 1 or steps < 0 or n_random < 1 or sigma < 0 or batch < 1:
         raise AvoXaiError(f"patch ({patch}), n_random ({n_random}) and batch ({batch}) must be >= 1 and steps "
                           f"({steps}) and sigma ({sigma}) >= 0")
     kinds, orders = _check_names(kinds, KINDS, "curve kind"), _check_names(orders, ORDERS, "patch order")
     replacements = _check_names(replacements, REPLACEMENTS, "replacement")
-    by = _check_names([by], RANKINGS, "ranking")[0]
+    ranking = {name: _check_names([by], RANKINGS, "ranking")[0] for name, by in ranking.items()}
+    if not attrs:
+        return {}
 
     grid = PatchGrid(x.shape[2], x.shape[3], patch)
-    relevance = grid.relevance(attr, by)
     counts = np.unique(np.rint(np.linspace(0, grid.n, steps + 2)).astype(np.int64))
-    perm_rng = np.random.default_rng(seed)
-    orderings = {o: ([patch_order(relevance, o, perm_rng) for _ in range(n_random)] if o == "random"
-                     else [patch_order(relevance, o)]) for o in orders}
+    perm_rng = np.random.default_rng(seed)  # the same permutations for every map
+    randoms = [patch_order(np.zeros(grid.n), "random", perm_rng) for _ in range(n_random)] if "random" in orders else []
+    orderings = {name: {o: randoms if o == "random" else [patch_order(grid.relevance(attr, ranking[name]), o)]
+                        for o in orders} for name, attr in attrs.items()}
     f_input, f_baseline = evaluate_pairs(forward, np.stack([x[0], b[0]]), np.stack([x[1], b[1]]), batch)
 
-    fills = None
-    if "road" in replacements:  # count the masks first, so that a repeated one is solved once
-        uses = Counter(RoadFills.key(i, removed[i]) for kind in kinds for order in orders
-                       for ordering in orderings[order] for c in counts
-                       for removed in [_removed(grid, ordering, c, kind)] if (~removed).any() for i in range(2))
-        fills = RoadFills(x, patch, uses)
-
-    curves, spread = {}, {}
+    # every curve of every map as runs, one per ordering; the random ones shared
+    runs: dict[str, dict[CurveKey, list[_CurveRun]]] = {name: {} for name in attrs}
+    shared: dict[CurveKey, list[_CurveRun]] = {}
     for ki, kind in enumerate(kinds):
         for ri, replacement in enumerate(replacements):
             for oi, order in enumerate(orders):
-                runs = np.stack([_curve_values(forward, x, b, grid, ordering, counts, kind, replacement, sigma,
-                                               np.random.default_rng([seed, ki, ri, oi, j]), batch, fills)
-                                 for j, ordering in enumerate(orderings[order])])
-                curves[(kind, order, replacement)] = runs.mean(0)
-                if order == "random":
-                    spread[(kind, order, replacement)] = runs.std(0)
-    return FaithfulnessCurves(frame=frame, fractions=counts / grid.n, counts=counts, curves=curves,
-                              f_input=float(f_input), f_baseline=float(f_baseline), n_patches=grid.n, patch=patch,
-                              by=by, random_std=spread)
+                key = (kind, order, replacement)
+                for name in attrs:
+                    if order == "random" and key in shared:
+                        runs[name][key] = shared[key]
+                        continue
+                    runs[name][key] = [_CurveRun(kind, replacement, ordering, (seed, ki, ri, oi, j))
+                                       for j, ordering in enumerate(orderings[name][order])]
+                    if order == "random":
+                        shared[key] = runs[name][key]
+    distinct = list({id(r): r for by_key in runs.values() for rs in by_key.values() for r in rs}.values())
+
+    queue = _PairQueue(forward, x.shape, batch)
+    for run in distinct:
+        if run.replacement == "plain":
+            _queue_plain(queue, x, b, grid, run, counts)
+    road = [run for run in distinct if run.replacement == "road"]
+    if road:  # count the masks first, so that a repeated one is solved once
+        points = [(run, removed) for run in road for _, removed in _imputed_points(grid, run, counts)]
+        fills = RoadFills(x, patch, Counter(RoadFills.key(i, removed[i]) for _, removed in points for i in range(2)))
+        total, done = len(points), [0]
+
+        def tick() -> None:
+            done[0] += 1
+            if on_imputation is not None:
+                on_imputation(done[0], total)
+
+        if on_imputation is not None:
+            on_imputation(0, total)
+        with _one_blas_thread():  # once for all solves (numpy's BLAS only; the forwards are torch's)
+            for run in road:
+                _queue_road(queue, x, b, grid, run, counts, sigma, fills, tick)
+    queue.flush()
+
+    values = np.append(np.asarray(queue.values, np.float64), np.nan)  # slot -1: undefined
+    out = {}
+    for name in attrs:
+        curves, spread = {}, {}
+        for key, rs in runs[name].items():
+            values_of = np.stack([values[r.slots] for r in rs])
+            curves[key] = values_of.mean(0)
+            if key[1] == "random":
+                spread[key] = values_of.std(0)
+        out[name] = FaithfulnessCurves(frame=frame, fractions=counts / grid.n, counts=counts, curves=curves,
+                                       f_input=float(f_input), f_baseline=float(f_baseline), n_patches=grid.n,
+                                       patch=patch, by=ranking[name], random_std=spread)
+    return out

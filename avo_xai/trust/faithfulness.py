@@ -6,6 +6,9 @@ perturbation metrics :mod:`avo_xai.trust.perturbation`."""
 
 from __future__ import annotations
 
+import time
+from contextlib import contextmanager
+
 import numpy as np
 import pandas as pd
 import torch
@@ -14,13 +17,46 @@ from avo_xai._progress import tqdm
 from avo_xai.report.html import Section
 from avo_xai.stats.bootstrap import auc_differences
 from avo_xai.trust.base import CheckOutput, TrustCheck, TrustContext, register_check, rows
-from avo_xai.trust.curves import FaithfulnessCurves, faithfulness_of_frame
+from avo_xai.trust.curves import FaithfulnessCurves, faithfulness_of_maps
 from avo_xai.trust.perturbation import infidelity
 from avo_xai.trust.report import figure_of
 
 CAPTION = ("Deletion and insertion curves, mean over frames, normalised from F(x) (1) to F(baseline) (0): most "
            "relevant patches first (morf), least first (lerf) and random; plain replacement solid, ROAD (noisy "
            "linear imputation) dashed.")
+
+
+#: perturbed pairs a forward call: the small models' forward costs the same per pair from 16 up,
+#: and a frame's curves are a few hundred pairs
+PAIRS_PER_CALL = 32
+
+
+class _RoadProgress:
+    """What the bar says while ROAD runs: its imputation is the costly part of the check, so
+    the postfix names it, the frame of the ROAD frames it is at and the pairs imputed so far."""
+
+    def __init__(self, bar, n_frames: int) -> None:
+        self.bar, self.n_frames, self.done, self.seconds = bar, n_frames, 0, 0.0
+        self._t0 = 0.0
+
+    @contextmanager
+    def frame(self, road: bool):
+        if not road:
+            yield
+            return
+        self._t0 = time.perf_counter()
+        self.bar.set_postfix_str(f"ROAD imputation, frame {self.done + 1}/{self.n_frames}")
+        try:
+            yield
+        finally:
+            self.done += 1
+            self.seconds += time.perf_counter() - self._t0
+            self.bar.set_postfix_str(f"ROAD {self.done}/{self.n_frames} frames, {self.seconds:.0f} s")
+
+    def pairs(self, done: int, total: int) -> None:
+        if done % 16 == 0 or done == total:
+            self.bar.set_postfix_str(f"ROAD imputation, frame {self.done + 1}/{self.n_frames}: "
+                                     f"{done}/{total} pairs")
 
 
 class FaithfulnessCheck(TrustCheck):
@@ -33,26 +69,50 @@ class FaithfulnessCheck(TrustCheck):
 
     def run(self, ctx: TrustContext) -> CheckOutput:
         trust = ctx.trust
-        aucs, curves, scores = [], [], []
+        # frame by frame, every method at once: the random orders, the distinct plain pairs and
+        # ROAD's masks of a frame are shared by its methods (faithfulness_of_maps)
+        by_frame: dict[int, list] = {}
         for method, result in ctx.attributions.items():
-            by = "signed" if result.signed else "abs"
-            for k, fa in enumerate(tqdm(result.frames, desc=f"faithfulness {ctx.name} {method}", unit="frame",
-                                        disable=not ctx.progress, leave=False)):
-                t = fa.frame
-                forward = ctx.function(t)
-                prev, cur = ctx.images(t)
-                bp, bc = ctx.baselines(t)
+            for k, fa in enumerate(result.frames):
+                by_frame.setdefault(fa.frame, []).append((method, k, fa))
+        road_frames = [t for t, entries in by_frame.items() if any(k % trust.road_every == 0 for _, k, _ in entries)]
+        aucs = {method: [] for method in ctx.attributions}
+        curves = {method: [] for method in ctx.attributions}
+        scores = {method: [] for method in ctx.attributions}
+        bar = tqdm(total=len(by_frame), desc=f"faithfulness {ctx.name}", unit="frame", disable=not ctx.progress,
+                   leave=False)
+        road = _RoadProgress(bar, len(road_frames))
+        for t, entries in by_frame.items():
+            forward = ctx.function(t)
+            prev, cur = ctx.images(t)
+            bp, bc = ctx.baselines(t)
+            groups: dict[tuple, dict] = {}
+            for method, k, fa in entries:
                 replacements = ("plain", "road") if k % trust.road_every == 0 else ("plain",)
-                c = faithfulness_of_frame(forward, prev[0].numpy(), cur[0].numpy(), bp[0].numpy(), bc[0].numpy(),
-                                          fa.prev, fa.cur, frame=t, patch=trust.patch, steps=trust.curve_steps,
-                                          replacements=replacements, by=by, n_random=trust.n_random,
-                                          seed=trust.seed + t)
-                aucs.append(c.auc_table(model=ctx.name, method=method))
-                curves.append(c.curve_table(model=ctx.name, method=method))
+                by = "signed" if ctx.attributions[method].signed else "abs"
+                groups.setdefault(replacements, {})[method] = (fa.prev, fa.cur, by)
+            for replacements, maps in groups.items():
+                with road.frame("road" in replacements):
+                    found = faithfulness_of_maps(forward, prev[0].numpy(), cur[0].numpy(), bp[0].numpy(),
+                                                 bc[0].numpy(), maps, frame=t, patch=trust.patch,
+                                                 steps=trust.curve_steps, replacements=replacements,
+                                                 n_random=trust.n_random, seed=trust.seed + t, batch=PAIRS_PER_CALL,
+                                                 on_imputation=road.pairs if ctx.progress else None)
+                for method, c in found.items():
+                    aucs[method].append(c.auc_table(model=ctx.name, method=method))
+                    curves[method].append(c.curve_table(model=ctx.name, method=method))
+            for method, k, fa in entries:
                 if k % trust.infidelity_every == 0:
                     value = infidelity(forward, (prev, cur), (torch.from_numpy(fa.prev)[None],
                                                               torch.from_numpy(fa.cur)[None]), seed=trust.seed + t)
-                    scores.append({"model": ctx.name, "method": method, "frame": t, "infidelity": float(value)})
+                    scores[method].append({"model": ctx.name, "method": method, "frame": t,
+                                           "infidelity": float(value)})
+            bar.update()
+        bar.close()
+        # method by method, as the tables have always been laid out
+        aucs = [a for method in aucs for a in aucs[method]]
+        curves = [c for method in curves for c in curves[method]]
+        scores = [s for method in scores for s in scores[method]]
         if not aucs:
             return CheckOutput()
         auc = pd.concat(aucs, ignore_index=True)

@@ -7,19 +7,18 @@ from __future__ import annotations
 
 from collections import Counter
 from collections.abc import Callable
-from contextlib import nullcontext
+from contextlib import contextmanager
 from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
-from scipy import ndimage, sparse
+from scipy import sparse
 from scipy.linalg import blas, lapack
 from scipy.sparse.linalg import splu
 
 from avo_xai.errors import AvoXaiError, NumericalError
 
 _NEIGHBOURS = [(dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1) if (dy, dx) != (0, 0)]
-_EIGHT = np.ones((3, 3), bool)
 
 
 # -- ROAD's noisy linear imputation -------------------------------------------------------------
@@ -39,15 +38,10 @@ _MAX_CELL = 32  # larger cells would make the per-shape constants costly to set 
 
 def _unanchored(removed: np.ndarray) -> np.ndarray:
     """Removed pixels whose 8-connected removed region touches no known pixel (nothing to
-    impute them from)."""
-    labels, n = ndimage.label(removed, structure=_EIGHT)
-    if n == 0:
-        return np.zeros_like(removed)
-    border = removed & ndimage.binary_dilation(~removed, structure=_EIGHT)
-    anchored = np.zeros(n + 1, bool)
-    anchored[np.unique(labels[border])] = True
-    anchored[0] = True
-    return ~anchored[labels]
+    impute them from): all of them where the whole image is removed, else none. A region short of
+    the whole image has a pixel with a 4-neighbour outside it, and that neighbour is known (a
+    removed one would be in the region), so only the whole image can go unanchored."""
+    return removed.copy() if removed.all() else np.zeros_like(removed)
 
 
 def _neighbour_sum(a: np.ndarray) -> np.ndarray:
@@ -237,25 +231,28 @@ class _CellSolver:
         diag = np.broadcast_to(self.line_matrix, (n_lines, h, h)).copy()
         off = np.zeros((max(n_lines - 1, 0), h, h))
         runs = []
-        for j in np.flatnonzero(removed_cells.any(0)):
-            edges = np.diff(np.concatenate([[0], removed_cells[:, j].view(np.int8), [0]]))
-            for k1, k2 in zip(np.flatnonzero(edges == 1), np.flatnonzero(edges == -1) - 1):
-                run = self.run(j, k1, k2)
-                shift = self.col_bands[j][0] - run.x0
-                runs.append((run, shift))
-                a, b, nl, nr = run.ylo, run.yhi, run.n_left, run.n_right
-                if not nl + nr:
-                    continue
-                s = run.to_lines
-                to_lines = known_x[:, run.ring + shift] @ s  # known ring values -> line rows
-                if nl:
-                    diag[j - 1, a:b, a:b] -= s[:nl, :nl]
-                    line_rhs[:, j - 1, a:b] += to_lines[:, :nl]
-                if nr:
-                    diag[j, a:b, a:b] -= s[nl:nl + nr, nl:nl + nr]
-                    line_rhs[:, j, a:b] += to_lines[:, nl:]
-                if nl and nr:
-                    off[j - 1, a:b, a:b] -= s[:nl, nl:nl + nr]
+        # the vertical runs of removed cells, column by column, top down
+        padded = np.zeros((removed_cells.shape[0] + 2, removed_cells.shape[1]), np.int8)
+        padded[1:-1] = removed_cells
+        edges = np.diff(padded, axis=0).T  # (columns, rows + 1)
+        for (j, k1), (_, stop) in zip(np.argwhere(edges == 1).tolist(), np.argwhere(edges == -1).tolist()):
+            k2 = stop - 1
+            run = self.run(j, k1, k2)
+            shift = self.col_bands[j][0] - run.x0
+            runs.append((run, shift))
+            a, b, nl, nr = run.ylo, run.yhi, run.n_left, run.n_right
+            if not nl + nr:
+                continue
+            s = run.to_lines
+            to_lines = known_x[:, run.ring + shift] @ s  # known ring values -> line rows
+            if nl:
+                diag[j - 1, a:b, a:b] -= s[:nl, :nl]
+                line_rhs[:, j - 1, a:b] += to_lines[:, :nl]
+            if nr:
+                diag[j, a:b, a:b] -= s[nl:nl + nr, nl:nl + nr]
+                line_rhs[:, j, a:b] += to_lines[:, nl:]
+            if nl and nr:
+                off[j - 1, a:b, a:b] -= s[:nl, nl:nl + nr]
         vals = x.copy()
         self._solve_lines(solve_flat, diag, off, line_rhs, vals)
         for run, shift in runs:
@@ -317,12 +314,25 @@ def _blas_controller():
     return ThreadpoolController()
 
 
+_BLAS_LIMITED = [0]  # depth of the _one_blas_thread contexts entered
+
+
+@contextmanager
 def _one_blas_thread():
     """A context that keeps BLAS to one thread: the cell solver makes many small dense calls,
-    which BLAS threads only slow down, by orders of magnitude when the cores are busy. A no-op
-    where threadpoolctl is not installed."""
+    which BLAS threads only slow down, by orders of magnitude when the cores are busy. Entered once
+    for many solves (a frame's curves), since setting the limit costs a good part of a solve; a
+    no-op inside another, and where threadpoolctl is not installed."""
     controller = _blas_controller()
-    return nullcontext() if controller is None else controller.limit(limits=1, user_api="blas")
+    if controller is None or _BLAS_LIMITED[0]:
+        yield
+        return
+    with controller.limit(limits=1, user_api="blas"):
+        _BLAS_LIMITED[0] += 1
+        try:
+            yield
+        finally:
+            _BLAS_LIMITED[0] -= 1
 
 
 @lru_cache(maxsize=4)

@@ -26,6 +26,7 @@ from scipy.stats import spearmanr
 from skimage.metrics import structural_similarity
 from torch import nn
 
+from avo_xai._progress import tqdm
 from avo_xai.errors import AvoXaiError
 from avo_xai.report.html import Section
 from avo_xai.trust.base import CheckOutput, TrustCheck, register_check, rows
@@ -225,28 +226,53 @@ def cascading_randomisation(model: nn.Module, explain: Explain, stages: Sequence
     stages 0..k re-initialised (``independent``: stage k only), compared per frame with the
     trained ones by Spearman rank correlation (:func:`rank_correlation`) and by SSIM of the maps
     each min-max normalised to [0, 1] (:func:`map_ssim`). Maps are compared as ``explain`` gives
-    them: return magnitudes for the |A| variant of the test."""
+    them: return magnitudes for the |A| variant of the test. :func:`cascade_of_methods` checks
+    several methods on one set of randomised copies."""
+    return cascade_of_methods(model, lambda m: {"": explain(m)}, stages, seed, independent, keep_maps)[""]
+
+
+def cascade_of_methods(model: nn.Module, explain: Callable[[nn.Module], dict[str, np.ndarray]],
+                       stages: Sequence[Stage] | None = None, seed: int = 0, independent: bool = False,
+                       keep_maps: bool = True, trained: dict[str, np.ndarray] | None = None,
+                       progress: Callable[[int, int], None] | None = None) -> dict[str, SanityResult]:
+    """:func:`cascading_randomisation` of several methods at once: ``explain(model)`` returns
+    each method's (N, H, W) maps (name -> maps), so that each randomised copy is made once and
+    whatever the methods share on it (its recurrent context) is computed once. ``trained``: every
+    method's maps of the trained model where the caller has them already (else explained);
+    ``progress(k, n)``: called after stage k of n. ``seconds`` of each result is the whole run's."""
     t0 = time.perf_counter()
     stages = list(cascade_stages(model) if stages is None else stages)
     if not stages:
         raise AvoXaiError("no stages to randomise; pass a non-empty list of (name, [modules])")
-    trained = _maps(explain, model, "trained")
-    flat = [k for k, m in enumerate(trained) if np.ptp(m) == 0]
-    if flat:
-        raise AvoXaiError(f"the trained model's map of frame {flat[0]} is constant, so there is nothing to "
-                          "compare; check the method and the frames explained")
-    rows, kept = [], []
-    for k, (name, _modules) in enumerate(stages):
-        maps = _maps(explain, randomised(model, stages, k, seed, independent), f"randomised ({name})", trained)
-        for f in range(len(trained)):
-            rows.append({"stage_index": k, "stage": name, "frame": f,
-                         "spearman": rank_correlation(trained[f], maps[f]), "ssim": map_ssim(trained[f], maps[f])})
-        if keep_maps:
-            kept.append(maps.astype(np.float32))
-    return SanityResult(table=pd.DataFrame(rows), stages=[name for name, _ in stages],
-                        variant=VARIANTS[int(independent)], seconds=time.perf_counter() - t0,
-                        trained_maps=trained.astype(np.float32) if keep_maps else None,
-                        stage_maps=kept if keep_maps else None)
+    given = explain(model) if trained is None else trained
+    names = list(given)
+    trained_maps = {name: _maps(lambda _m, got=got: got, model, "trained") for name, got in given.items()}
+    for name, maps in trained_maps.items():
+        flat = [k for k, m in enumerate(maps) if np.ptp(m) == 0]
+        if flat:
+            raise AvoXaiError(f"the trained model's map of frame {flat[0]} is constant, so there is nothing to "
+                              "compare; check the method and the frames explained")
+    rows = {name: [] for name in names}
+    kept = {name: [] for name in names}
+    for k, (stage, _modules) in enumerate(stages):
+        found = explain(randomised(model, stages, k, seed, independent))
+        for name in names:
+            trained_k = trained_maps[name]
+            maps = _maps(lambda _m, got=found[name]: got, model, f"randomised ({stage})", trained_k)
+            for f in range(len(trained_k)):
+                rows[name].append({"stage_index": k, "stage": stage, "frame": f,
+                                   "spearman": rank_correlation(trained_k[f], maps[f]),
+                                   "ssim": map_ssim(trained_k[f], maps[f])})
+            if keep_maps:
+                kept[name].append(maps.astype(np.float32))
+        if progress is not None:
+            progress(k + 1, len(stages))
+    seconds = time.perf_counter() - t0
+    return {name: SanityResult(table=pd.DataFrame(rows[name]), stages=[n for n, _ in stages],
+                               variant=VARIANTS[int(independent)], seconds=seconds,
+                               trained_maps=trained_maps[name].astype(np.float32) if keep_maps else None,
+                               stage_maps=kept[name] if keep_maps else None)
+            for name in names}
 
 
 def ig_explainer(checkpoint, stack, frames: range, settings=None, which: str = "combined") -> Explain:
@@ -268,6 +294,26 @@ def ig_explainer(checkpoint, stack, frames: range, settings=None, which: str = "
 
 
 # -- the trust check ---------------------------------------------------------------------------------
+#: methods whose maps do not depend on the IG settings (steps, tolerance)
+_STEP_FREE = ("saliency", "input_x_gradient")
+
+
+def _same_maps(result, frames: range, quiet, settings) -> np.ndarray | None:
+    """The trained maps of ``frames`` from the run's own attributions where the cascade's settings
+    (``quiet``) would compute the same ones: a method that ignores the IG settings, or the same
+    steps without a tolerance loop; computed afresh (None) where a frame is missing or was read
+    from the cache (stored in float16)."""
+    if not (result.method in _STEP_FREE or (quiet.steps == settings.steps and settings.tolerance is None)):
+        return None
+    if not isinstance(result.frames, list):
+        return None
+    by_frame = {fa.frame: fa for fa in result.frames}
+    picked = [by_frame.get(t) for t in frames]
+    if any(fa is None or fa.cached for fa in picked):
+        return None
+    return np.stack([fa.saliency() for fa in picked])
+
+
 class SanityCheck(TrustCheck):
     """Cascading randomisation of every method's maps on a few evenly spaced frames."""
 
@@ -278,25 +324,37 @@ class SanityCheck(TrustCheck):
 
     def run(self, ctx) -> CheckOutput:
         from avo_xai.attribution.engine import AttributionSettings, SequenceExplainer
+        from avo_xai.inference.recurrent import run_context
 
-        if not isinstance(ctx.model, nn.Module):
+        if not isinstance(ctx.model, nn.Module) or not ctx.attributions:
             return CheckOutput()
         s = ctx.settings
         quiet = AttributionSettings(**{**{k: getattr(s, k) for k in s.__dataclass_fields__},
                                        "steps": ctx.trust.sanity_steps, "tolerance": None, "warn_above": math.inf})
         chosen = ctx.spaced(ctx.trust.sanity_frames)
-        parts, tables = [], []
-        for method in ctx.attributions:
-            def explain(m, method=method):
-                e = SequenceExplainer(m, ctx.card, quiet, name=ctx.name, method=method, labels=ctx.labels)
-                return e.explain(ctx.stack, chosen, T_star=ctx.T_star, progress=False).saliency_stack()
+        methods = list(ctx.attributions)
 
-            result = cascading_randomisation(ctx.model, explain, seed=ctx.trust.seed, keep_maps=False)
+        def explain(m: nn.Module, context=None, which=methods) -> dict[str, np.ndarray]:
+            # one context pass per model (trained or randomised), shared by every method
+            context = context or run_context(m.eval(), ctx.stack)
+            return {method: SequenceExplainer(m, ctx.card, quiet, name=ctx.name, method=method, labels=ctx.labels)
+                    .explain(ctx.stack, chosen, context=context, T_star=ctx.T_star, progress=False).saliency_stack()
+                    for method in which}
+
+        trained = {method: _same_maps(ctx.attributions[method], chosen, quiet, s) for method in methods}
+        missing = [method for method, maps in trained.items() if maps is None]
+        if missing:  # on the run's own context
+            trained.update(explain(ctx.model, ctx.context, missing))
+        bar = tqdm(total=len(cascade_stages(ctx.model)), desc=f"sanity {ctx.name}", unit="stage",
+                   disable=not ctx.progress, leave=False)
+        results = cascade_of_methods(ctx.model, explain, seed=ctx.trust.seed, keep_maps=False, trained=trained,
+                                     progress=lambda k, n: bar.update())
+        bar.close()
+        parts, tables = [], []
+        for method, result in results.items():
             parts += [result.to_frame(ctx.name, method),
                       rows(ctx.name, method, self.name, "flagged", "", float(result.flagged()))]
             tables.append(result.table.assign(model=ctx.name, method=method))
-        if not parts:
-            return CheckOutput()
         return CheckOutput(rows=pd.concat(parts, ignore_index=True),
                            tables={"sanity.csv": pd.concat(tables, ignore_index=True)})
 
