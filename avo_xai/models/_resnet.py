@@ -29,7 +29,6 @@ import torch
 from torch import nn
 
 from avo_xai.errors import CheckpointError
-from avo_xai.models.contract import check_input_size
 
 #: ImageNet-ish mean and std of monodepth2's encoder (one value for every channel)
 MONODEPTH2_MEAN = 0.45
@@ -268,28 +267,6 @@ def layout_from_keys(state: dict, prefix: str, path: Path, what: str) -> ResNetL
 
 
 # -- strict loading -------------------------------------------------------------------------------
-def parse_spec(spec: str, prefix: str, default: tuple[int, int], noun: str) -> tuple[Path, tuple[int, int]]:
-    """``PREFIX:PATH[:HxW]`` -> (path, (H, W)); ``noun`` names PATH in messages (DIR, FILE). A
-    trailing ``:HxW`` is the size (so a Windows drive letter stays part of the path)."""
-    body = spec.removeprefix(prefix)
-    path, sep, tail = body.rpartition(":")
-    size = default
-    example = f"{default[0]}x{default[1]}"
-    if sep and re.fullmatch(r"-?\d+[xX]-?\d+", tail):
-        h, w = (int(v) for v in re.split("[xX]", tail))
-        if h < 1 or w < 1:
-            raise CheckpointError(f"--models {spec}: the input size {tail} must be positive; give HxW, e.g. {example}")
-        size = check_input_size((h, w), f"--models {spec}")
-    elif sep and re.fullmatch(r"[-\dxX]+", tail):
-        raise CheckpointError(f"--models {spec}: {tail!r} is not an input size; give {prefix}{noun}:HxW, "
-                              f"e.g. :{example}")
-    else:
-        path = body
-    if not path:
-        raise CheckpointError(f"--models {spec}: no {noun}; give {prefix}{noun} or {prefix}{noun}:HxW")
-    return Path(path).expanduser(), size
-
-
 def first_keys(keys: Iterable[str], n: int = 3) -> str:
     """The first ``n`` of ``keys`` (sorted) and how many more."""
     keys = sorted(keys)

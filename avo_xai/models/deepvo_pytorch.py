@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import contextlib
 import math
-import re
 from pathlib import Path
 
 import numpy as np
@@ -40,7 +39,7 @@ from avo_xai.errors import CheckpointError
 from avo_xai.geometry.se3 import se3_inverse, se3_log
 from avo_xai.models.contract import check_input_size
 from avo_xai.models.protocol import ContextSpec, ModelCard
-from avo_xai.models.registry import ModelFamily, register_family, stem_name
+from avo_xai.models.registry import file_family, parse_path_spec, stem_name
 
 #: The encoder blocks of DeepVO-pytorch's model.py: name, kernel, stride (padding (k-1)//2).
 LAYERS: tuple[tuple[str, int, int], ...] = (
@@ -280,22 +279,7 @@ MAX_LSTM_PARAMS = 1_000_000_000
 
 def parse_deepvo_pytorch_spec(spec: str) -> tuple[Path, tuple[int, int]]:
     """``deepvo-pytorch:PATH[:HxW]`` -> (path, (H, W)); the size defaults to 184x608 (params.py)."""
-    body = spec[len(SPEC_PREFIX):] if spec.startswith(SPEC_PREFIX) else spec
-    path, sep, tail = body.rpartition(":")
-    size = DEFAULT_INPUT_SIZE
-    if sep and re.fullmatch(r"-?\d+[xX]-?\d+", tail):
-        h, w = (int(v) for v in re.split("[xX]", tail))
-        if h < 1 or w < 1:
-            raise CheckpointError(f"--models {spec}: the input size {tail} must be positive; give HxW, e.g. 184x608")
-        size = check_input_size((h, w), f"--models {spec}")
-    elif sep and re.fullmatch(r"[-\dxX]+", tail):
-        raise CheckpointError(f"--models {spec}: {tail!r} is not an input size; give deepvo-pytorch:PATH:HxW, "
-                              "e.g. :184x608")
-    else:
-        path = body
-    if not path:
-        raise CheckpointError(f"--models {spec}: no file; give deepvo-pytorch:PATH or deepvo-pytorch:PATH:HxW")
-    return Path(path).expanduser(), size
+    return parse_path_spec(spec, SPEC_PREFIX, DEFAULT_INPUT_SIZE, "PATH")
 
 
 def _size_hint(width: int, channels: int, asked: tuple[int, int]) -> str:
@@ -423,20 +407,7 @@ def load_deepvo_pytorch(path, input_size: tuple[int, int] = DEFAULT_INPUT_SIZE) 
     return model, card
 
 
-def load_deepvo_pytorch_spec(spec: str) -> tuple[DeepVOPytorch, ModelCard]:
-    """``deepvo-pytorch:PATH[:HxW]`` -> the adapter and its card."""
-    path, size = parse_deepvo_pytorch_spec(spec)
-    return load_deepvo_pytorch(path, size)
-
-
-def _files(spec: str) -> list[Path]:
-    try:
-        return [parse_deepvo_pytorch_spec(spec)[0]]
-    except CheckpointError:
-        return []
-
-
-FAMILY = register_family(ModelFamily(
-    name="deepvo-pytorch", prefix=SPEC_PREFIX, load=load_deepvo_pytorch_spec, files=_files,
+FAMILY = file_family(
+    "deepvo-pytorch", SPEC_PREFIX, parse_deepvo_pytorch_spec, load_deepvo_pytorch,
     display=lambda spec, card: stem_name("deepvo-pytorch", card.path),
-    help="deepvo-pytorch:PATH[:HxW], a state_dict of ChiWeiHsiao/DeepVO-pytorch (default 184x608)"))
+    help="deepvo-pytorch:PATH[:HxW], a state_dict of ChiWeiHsiao/DeepVO-pytorch (default 184x608)")

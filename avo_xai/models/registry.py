@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import hashlib
 import importlib
+import re
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -20,6 +21,7 @@ from pathlib import Path
 import torch
 
 from avo_xai.errors import CheckpointError
+from avo_xai.models.contract import check_input_size
 from avo_xai.models.protocol import VOModel
 
 #: the modules of the built-in families (each calls :func:`register_family` when imported)
@@ -60,6 +62,44 @@ def register_family(family: ModelFamily) -> ModelFamily:
         raise ValueError(f"a family prefix ends with ':' (got {family.prefix!r})")
     _FAMILIES[family.name] = family
     return family
+
+
+def parse_path_spec(spec: str, prefix: str, default: tuple[int, int], noun: str) -> tuple[Path, tuple[int, int]]:
+    """``PREFIX:PATH[:HxW]`` -> (path, (H, W)); ``noun`` names PATH in messages (DIR, FILE). A
+    trailing ``:HxW`` is the size (so a Windows drive letter stays part of the path)."""
+    body = spec.removeprefix(prefix)
+    path, sep, tail = body.rpartition(":")
+    size = default
+    example = f"{default[0]}x{default[1]}"
+    if sep and re.fullmatch(r"-?\d+[xX]-?\d+", tail):
+        h, w = (int(v) for v in re.split("[xX]", tail))
+        if h < 1 or w < 1:
+            raise CheckpointError(f"--models {spec}: the input size {tail} must be positive; give HxW, e.g. {example}")
+        size = check_input_size((h, w), f"--models {spec}")
+    elif sep and re.fullmatch(r"[-\dxX]+", tail):
+        raise CheckpointError(f"--models {spec}: {tail!r} is not an input size; give {prefix}{noun}:HxW, "
+                              f"e.g. :{example}")
+    else:
+        path = body
+    if not path:
+        raise CheckpointError(f"--models {spec}: no {noun}; give {prefix}{noun} or {prefix}{noun}:HxW")
+    return Path(path).expanduser(), size
+
+
+def file_family(name: str, prefix: str, parse: Callable[[str], tuple], load: Callable[..., tuple[VOModel, object]],
+                display: Callable[[str, object], str], help: str = "", conventions: dict | None = None) -> ModelFamily:
+    """Register a family whose spec is ``PREFIX:PATH[...]``: ``parse(spec)`` gives the path first
+    (then whatever else ``load`` takes, e.g. the input size) or raises :class:`CheckpointError`,
+    and ``load(*parse(spec))`` loads it; the family's files are that path."""
+
+    def files(spec: str) -> list[Path]:
+        try:
+            return [Path(parse(spec)[0])]
+        except CheckpointError:  # the loader reports a bad spec
+            return []
+
+    return register_family(ModelFamily(name=name, prefix=prefix, load=lambda spec: load(*parse(spec)), files=files,
+                                       display=display, help=help, conventions=dict(conventions or {})))
 
 
 def families() -> list[ModelFamily]:

@@ -1,7 +1,8 @@
 """Model families that ship with avo-xai, one module each (monodepth2, SC-SfMLearner, ...).
 
 Importing this package imports every module in it, and each module registers its family at its
-end (``FAMILY = register_family(ModelFamily(...))``), so a new family is one new file here: no
+end (``FAMILY = file_family(...)`` for a family named by a file or folder, else
+``register_family(ModelFamily(...))``), so a new family is one new file here: no
 list to extend. Modules whose names start with ``_`` are helpers and are not imported.
 """
 

@@ -49,14 +49,13 @@ from avo_xai.models._resnet import (
     build_empty,
     layout_from_keys,
     load_strict,
-    parse_spec,
     pose_stages,
     read_weights,
     tensor_entries,
 )
 from avo_xai.models.contract import check_input_size
 from avo_xai.models.protocol import ContextSpec, ModelCard
-from avo_xai.models.registry import ModelFamily, register_family
+from avo_xai.models.registry import file_family, parse_path_spec
 
 SPEC_PREFIX = "monodepth2:"
 DEFAULT_INPUT_SIZE: tuple[int, int] = (192, 640)  # options.py --height 192 --width 640
@@ -172,7 +171,7 @@ class Monodepth2Pose(nn.Module):
 # -- loading -----------------------------------------------------------------------------------------
 def parse_monodepth2_spec(spec: str) -> tuple[Path, tuple[int, int]]:
     """``monodepth2:DIR[:HxW]`` -> (folder, (H, W)); the size defaults to 192x640 (options.py)."""
-    return parse_spec(spec, SPEC_PREFIX, DEFAULT_INPUT_SIZE, "DIR")
+    return parse_path_spec(spec, SPEC_PREFIX, DEFAULT_INPUT_SIZE, "DIR")
 
 
 def _other_family(state: dict) -> str | None:
@@ -244,22 +243,9 @@ def load_monodepth2(folder, input_size: tuple[int, int] = DEFAULT_INPUT_SIZE) ->
     return model, card
 
 
-def load_monodepth2_spec(spec: str) -> tuple[Monodepth2Pose, ModelCard]:
-    """``monodepth2:DIR[:HxW]`` -> the adapter and its card."""
-    folder, size = parse_monodepth2_spec(spec)
-    return load_monodepth2(folder, size)
-
-
-def _files(spec: str) -> list[Path]:
-    try:
-        return [parse_monodepth2_spec(spec)[0]]
-    except CheckpointError:
-        return []
-
-
-FAMILY = register_family(ModelFamily(
-    name="monodepth2", prefix=SPEC_PREFIX, load=load_monodepth2_spec, files=_files,
+FAMILY = file_family(
+    "monodepth2", SPEC_PREFIX, parse_monodepth2_spec, load_monodepth2,
     display=lambda spec, card: f"monodepth2:{Path(card.path).resolve().name}",
     help="monodepth2:DIR[:HxW], a monodepth2 weights folder (pose_encoder.pth, pose.pth; default 192x640)",
-    conventions=CONVENTIONS))
+    conventions=CONVENTIONS)
 

@@ -44,14 +44,13 @@ from avo_xai.models._resnet import (
     build_empty,
     layout_from_keys,
     load_strict,
-    parse_spec,
     pose_stages,
     read_weights,
     tensor_entries,
 )
 from avo_xai.models.contract import check_input_size
 from avo_xai.models.protocol import ContextSpec, ModelCard
-from avo_xai.models.registry import ModelFamily, register_family, stem_name
+from avo_xai.models.registry import file_family, parse_path_spec, stem_name
 
 SPEC_PREFIX = "sc-sfmlearner:"
 DEFAULT_INPUT_SIZE: tuple[int, int] = (256, 832)  # train.py / test_vo.py --img-height 256 --img-width 832
@@ -185,7 +184,7 @@ class SCSfMLearnerPose(nn.Module):
 # -- loading -----------------------------------------------------------------------------------------
 def parse_sc_sfmlearner_spec(spec: str) -> tuple[Path, tuple[int, int]]:
     """``sc-sfmlearner:FILE[:HxW]`` -> (file, (H, W)); the size defaults to 256x832."""
-    return parse_spec(spec, SPEC_PREFIX, DEFAULT_INPUT_SIZE, "FILE")
+    return parse_path_spec(spec, SPEC_PREFIX, DEFAULT_INPUT_SIZE, "FILE")
 
 
 def _monodepth2_file(state: dict) -> str | None:
@@ -243,21 +242,8 @@ def load_sc_sfmlearner(path, input_size: tuple[int, int] = DEFAULT_INPUT_SIZE) -
     return model, card
 
 
-def load_sc_sfmlearner_spec(spec: str) -> tuple[SCSfMLearnerPose, ModelCard]:
-    """``sc-sfmlearner:FILE[:HxW]`` -> the adapter and its card."""
-    path, size = parse_sc_sfmlearner_spec(spec)
-    return load_sc_sfmlearner(path, size)
-
-
-def _files(spec: str) -> list[Path]:
-    try:
-        return [parse_sc_sfmlearner_spec(spec)[0]]
-    except CheckpointError:
-        return []
-
-
-FAMILY = register_family(ModelFamily(
-    name="sc-sfmlearner", prefix=SPEC_PREFIX, load=load_sc_sfmlearner_spec, files=_files,
+FAMILY = file_family(
+    "sc-sfmlearner", SPEC_PREFIX, parse_sc_sfmlearner_spec, load_sc_sfmlearner,
     display=lambda spec, card: stem_name("sc-sfmlearner", card.path),
     help="sc-sfmlearner:FILE[:HxW], an SC-SfMLearner-Release pose checkpoint (default 256x832)",
-    conventions=CONVENTIONS))
+    conventions=CONVENTIONS)
