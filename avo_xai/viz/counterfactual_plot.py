@@ -31,7 +31,8 @@ def effect_timeline(effects: pd.DataFrame, title: str = "") -> Figure:
         if has_gt:
             axes[1].plot(g["frame"], g["trans_error_change_m"], **style)
     axes[0].set_ylabel("change of the\ntranslation (m)")
-    axes[0].legend(fontsize=7, loc="lower right", bbox_to_anchor=(1.0, 1.0), ncol=4, frameon=False,
+    # above the first panel, left-aligned: the title goes above the legend (fig.suptitle)
+    axes[0].legend(fontsize=7, loc="lower left", bbox_to_anchor=(0.0, 1.0), ncol=4, frameon=False,
                    borderaxespad=0.2)
     if has_gt:
         axes[1].axhline(0.0, color="0.6", lw=0.8)
@@ -52,6 +53,6 @@ def effect_timeline(effects: pd.DataFrame, title: str = "") -> Figure:
         a.grid(alpha=0.25)
     axes[-1].set_xlabel("frame")
     if title:
-        axes[0].set_title(title, loc="left", fontsize=9)
+        fig.suptitle(title, x=0.01, ha="left", fontsize=9)
     fig.tight_layout()
     return fig
