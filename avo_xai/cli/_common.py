@@ -80,6 +80,8 @@ models_option = click.option(
          "folder with pose_encoder.pth and pose.pth; default 192x640), sc-sfmlearner:FILE[:HxW] (an "
          "SC-SfMLearner pose checkpoint; default 256x832) or python:FILE.py[:FACTORY] (your own module: "
          "the file is imported, which runs it; load only files you trust).")
+camera_option = click.option(
+    "--camera", default=None, help="Camera folder (default: image_2 if present, else image_0).")
 device_option = click.option(
     "--device", default="auto", show_default=True, metavar="DEVICE",
     help="cpu, cuda, cuda:N, or auto (CUDA when present).")

@@ -7,6 +7,7 @@ from pathlib import Path
 import click
 
 from avo_xai.cli._common import (
+    camera_option,
     cluster_options,
     driver_device,
     device_option,
@@ -41,7 +42,7 @@ from avo_xai.cli.segment_cmd import segmenter_options
 @models_option
 @device_option
 @kitti_root_option
-@click.option("--camera", default=None)
+@camera_option
 @ig_options
 @method_option
 @cluster_options

@@ -7,7 +7,8 @@ from pathlib import Path
 
 import click
 
-from avo_xai.cli._common import device_option, kitti_root_option, models_option, one_seq, resolve_data, split_list
+from avo_xai.cli._common import (camera_option, device_option, kitti_root_option, models_option, one_seq,
+                                 resolve_data, split_list)
 from avo_xai.cli._options import ig_options
 from avo_xai.cli.segment_cmd import segmenter_options
 
@@ -28,7 +29,7 @@ from avo_xai.cli.segment_cmd import segmenter_options
 @models_option
 @device_option
 @kitti_root_option
-@click.option("--camera", default=None, help="Camera folder (default: image_2 if present, else image_0).")
+@camera_option
 @click.option("--seg-masks", type=click.Path(path_type=Path), default=None,
               help="On real frames: label PNGs, one per frame, of what to remove (the removed pixels are inpainted; "
                    "the built-in world is re-rendered and needs none).")

@@ -7,6 +7,7 @@ from pathlib import Path
 import click
 
 from avo_xai.cli._common import (
+    camera_option,
     device_option,
     kitti_root_option,
     models_option,
@@ -21,7 +22,7 @@ from avo_xai.cli._common import (
 @models_option
 @device_option
 @kitti_root_option
-@click.option("--camera", default=None, help="Camera folder (default: image_2 if present, else image_0).")
+@camera_option
 @click.option("--backend", type=click.Choice(["torch", "onnxruntime"]), default="onnxruntime", show_default=True)
 @click.option("--mirror", is_flag=True,
               help="Also evaluate every sequence mirrored left-right (frames and poses), as <seq>-mirrored: "

@@ -7,6 +7,7 @@ from pathlib import Path
 import click
 
 from avo_xai.cli._common import (
+    camera_option,
     device_option,
     kitti_root_option,
     models_option,
@@ -21,7 +22,7 @@ from avo_xai.cli._common import (
 @models_option
 @device_option
 @kitti_root_option
-@click.option("--camera", default=None)
+@camera_option
 @click.option("--seg-masks", type=click.Path(path_type=Path), default=None,
               help="Masks whose car/person classes give the moving-object area (built-in data: its own).")
 @click.option("--class-map", type=click.Path(path_type=Path), default=None, help="JSON class map of the masks.")

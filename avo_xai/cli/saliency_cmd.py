@@ -8,6 +8,7 @@ import click
 
 from avo_xai.cli._options import ig_options, method_option
 from avo_xai.cli._common import (
+    camera_option,
     cluster_options,
     driver_device,
     device_option,
@@ -46,7 +47,7 @@ def tolerance_sentence(comp, settings) -> str:
 @models_option
 @device_option
 @kitti_root_option
-@click.option("--camera", default=None, help="Camera folder (default: image_2 if present, else image_0).")
+@camera_option
 @ig_options
 @method_option
 @cluster_options

@@ -9,6 +9,7 @@ from pathlib import Path
 import click
 
 from avo_xai.cli._common import (
+    camera_option,
     device_option,
     kitti_root_option,
     models_option,
@@ -25,7 +26,7 @@ from avo_xai.cli._options import ig_options
 @models_option
 @device_option
 @kitti_root_option
-@click.option("--camera", default=None, help="Camera folder (default: image_2 if present, else image_0).")
+@camera_option
 @click.option("--seg-masks", type=click.Path(path_type=Path), default=None,
               help="Label PNGs, one per frame, whose vehicle and person classes mark moving objects (default on "
                    "the built-in data: its ground-truth moving-object masks; without either, the three moving-"

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import click
 
-from avo_xai.cli._common import device_option, kitti_root_option, resolve_data
+from avo_xai.cli._common import camera_option, device_option, kitti_root_option, resolve_data
 
 
 def parse_size(ctx, param, value):
@@ -41,7 +41,7 @@ def segmenter_options(class_map_name: str = "--class-map", size_name: str = "--i
 @click.option("--seq", required=True, help="Sequence id, e.g. 06.")
 @click.option("--frames", "frame_range", default=None, help="START:END (END exclusive); default: all frames.")
 @kitti_root_option
-@click.option("--camera", default=None, help="Camera folder (default: image_2 if present, else image_0).")
+@camera_option
 @click.option("--segmenter", required=True, metavar="MODEL",
               help="A transformers semantic-segmentation model: the folder save_pretrained wrote, or a hub name "
                    "where the network allows.")

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import click
 
-from avo_xai.cli._common import device_option, kitti_root_option, parse_seqs, resolve_data, split_list
+from avo_xai.cli._common import camera_option, device_option, kitti_root_option, parse_seqs, resolve_data, split_list
 
 
 @click.command()
@@ -15,7 +15,7 @@ from avo_xai.cli._common import device_option, kitti_root_option, parse_seqs, re
 @click.option("--config", "config_name", default="small", show_default=True, help="Model configuration.")
 @kitti_root_option
 @click.option("--train-seqs", default="00,01,02,08,09", show_default=True)
-@click.option("--camera", default=None, help="Camera folder (default: image_2 if present, else image_0).")
+@camera_option
 @click.option("--epochs", type=click.IntRange(1, 10000), default=30, show_default=True)
 @click.option("--batch-size", type=click.IntRange(1, 1024), default=8, show_default=True)
 @click.option("--min-len", type=click.IntRange(1, 1000), default=4, show_default=True,

@@ -8,6 +8,7 @@ from pathlib import Path
 import click
 
 from avo_xai.cli._common import (
+    camera_option,
     device_option,
     kitti_root_option,
     models_option,
@@ -25,7 +26,7 @@ from avo_xai.cli._options import ig_options
               help="Comma-separated attribution methods to check (see avo-xai saliency --method).")
 @device_option
 @kitti_root_option
-@click.option("--camera", default=None)
+@camera_option
 @ig_options
 @click.option("--sanity-frames", type=click.IntRange(0, 1000), default=5, show_default=True,
               help="Frames (evenly spaced) of the randomisation cascade; 0 skips it.")
