@@ -147,3 +147,45 @@ def test_road_curves_equal_imputing_every_point_on_its_own():
             got = curves.curve(kind, order, "road")
             assert np.array_equal(np.isnan(got), np.isnan(expected))
             assert np.allclose(got, expected, atol=1e-5, equal_nan=True)
+
+
+def test_road_fills_solved_by_worker_processes_give_the_same_curves(tmp_path, monkeypatch):
+    """With workers the masks of a frame are solved in forked processes (seen by the pids that
+    solved them), and every curve equals the inline one bit for bit."""
+    import os
+
+    from avo_xai.trust import _imputation_pool as pool
+    from avo_xai.trust.curves import faithfulness_of_maps
+
+    log = tmp_path / "pids"
+    inner = pool._anchored_fill
+
+    def logged(image, removed, patch):
+        with open(log, "a") as fh:
+            fh.write(f"{os.getpid()}\n")
+        return inner(image, removed, patch)
+
+    monkeypatch.setattr(pool, "_anchored_fill", logged)
+    h, w, patch = 64, 160, 16
+    x, b = np.stack([_image(1, h, w), _image(2, h, w)]), np.zeros((2, 3, h, w), np.float32)
+    rng = np.random.default_rng(4)
+    maps = {m: (rng.normal(size=(3, h, w)), rng.normal(size=(3, h, w)), "signed") for m in ("a", "b")}
+    weight = torch.from_numpy(rng.normal(size=(2, 3, h, w)).astype(np.float32))
+
+    def forward(prev, cur):
+        return torch.tanh((prev * weight[0]).flatten(1).sum(1) / 40) + ((cur * weight[1]).flatten(1).sum(1) / 40) ** 2
+
+    def curves(workers):
+        log.unlink(missing_ok=True)
+        found = faithfulness_of_maps(forward, x[0], x[1], b[0], b[1], maps, patch=patch, steps=10, n_random=2,
+                                     replacements=("road",), seed=5, workers=workers)
+        return found, set(log.read_text().split())
+
+    inline, inline_pids = curves(1)
+    pooled, pooled_pids = curves(2)
+    assert inline_pids == {str(os.getpid())}
+    assert pooled_pids and str(os.getpid()) not in pooled_pids  # the workers solved every mask
+    for name in maps:
+        assert inline[name].curves.keys() == pooled[name].curves.keys()
+        for key, curve in inline[name].curves.items():
+            assert np.array_equal(curve, pooled[name].curves[key], equal_nan=True), (name, key)

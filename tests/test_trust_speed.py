@@ -222,7 +222,7 @@ def _check_context(progress: bool):
     trust = TrustSettings(patch=PATCH, curve_steps=4, n_random=2, road_every=3, infidelity_every=100)
     return SimpleNamespace(
         name="toy", trust=trust, attributions=attributions, progress=progress, frames=frames,
-        function=lambda t: forward,
+        function=lambda t: forward, pair_forward=lambda t: forward,
         images=lambda t: tuple(torch.from_numpy(a)[None] for a in images[t]),
         baselines=lambda t: tuple(torch.from_numpy(a)[None] for a in base[t])), forward
 

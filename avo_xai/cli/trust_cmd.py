@@ -40,6 +40,9 @@ from avo_xai.cli._options import ig_options
               help="Random orders averaged for the random curve.")
 @click.option("--road-every", type=click.IntRange(1, 10000), default=5, show_default=True,
               help="ROAD (noisy linear imputation) curves on every N-th frame; plain ones on all.")
+@click.option("--curve-backend", type=click.Choice(["onnxruntime", "torch"]), default="onnxruntime", show_default=True,
+              help="What evaluates the perturbed pairs of the faithfulness curves (onnxruntime: on the CPU, for "
+                   "models that export their step; the others use torch).")
 @click.option("--no-memory", is_flag=True, help="Skip the memory attribution.")
 @click.option("--lags", type=click.IntRange(0, 64), default=0, show_default=True, metavar="K",
               help="Memory by frame: attribute the last K pairs of the window and the state before them "
@@ -55,7 +58,7 @@ from avo_xai.cli._options import ig_options
               help="Result folder (default: runs/trust-SEQ-START-END).")
 def trust(seq, frame_range, models, methods, device, kitti_root, camera, target, baseline, steps, tolerance,
           max_steps, no_cache, sanity_frames, sanity_steps, patch, curve_steps, n_random, road_every, no_memory, seed,
-          workers, ray_address, out, lags=0, checks=None) -> None:
+          workers, ray_address, out, lags=0, checks=None, curve_backend="onnxruntime") -> None:
     """Trust checks of each model's explanations: trust.csv, curves and report.html."""
     from avo_xai._device import resolve_device
     from avo_xai.analyses.trust import TrustSettings, run_trust, write_trust
@@ -96,7 +99,8 @@ def trust(seq, frame_range, models, methods, device, kitti_root, camera, target,
     ts = TrustSettings(methods=tuple(method_list), sanity=sanity_frames > 0, sanity_frames=sanity_frames,
                        sanity_steps=sanity_steps, patch=patch, curve_steps=curve_steps,
                        n_random=n_random, road_every=road_every, memory=not no_memory, seed=seed, lags=lags,
-                       checks=tuple(split_list(checks, "--checks")) if checks else None)
+                       checks=tuple(split_list(checks, "--checks")) if checks else None,
+                       onnx_curves=curve_backend == "onnxruntime")
     from avo_xai.trust import active_checks
 
     active_checks(ts)  # unknown check names fail before any work

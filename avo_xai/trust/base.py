@@ -55,6 +55,7 @@ class TrustSettings:
     lags: int = 0
     seed: int = 0
     checks: tuple | None = None
+    onnx_curves: bool = True  # faithfulness curves on onnxruntime where the model exports its step
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -99,6 +100,7 @@ class TrustContext:
     labels: object = None
     cache: object = None
     progress: bool = False
+    _onnx: dict = field(default_factory=dict, repr=False)  # the onnxruntime session of pair_forward
 
     @property
     def device(self) -> torch.device:
@@ -113,6 +115,23 @@ class TrustContext:
                                  state=state_to(self.context.state_before(t), self.device),
                                  reference=None if reference is None else reference.to(self.device),
                                  t_star=None if t_star is None else t_star.to(self.device))
+
+    def pair_forward(self, t: int):
+        """``(prev, cur) -> F`` of frame t without gradients, for the many perturbed pairs of the
+        faithfulness curves: on onnxruntime where the model exports its step and runs on the CPU
+        (faster than torch eager; the same F to about 1e-7), else :meth:`function`."""
+        if self.device.type == "cpu" and self.trust.onnx_curves:
+            if "session" not in self._onnx:
+                from avo_xai.inference.onnx_forward import onnx_pair_session
+
+                self._onnx["session"] = onnx_pair_session(self.model, self.card)
+            session = self._onnx["session"]
+            if session is not None:
+                from avo_xai.inference.onnx_forward import OnnxPairFunction
+
+                f = self.function(t)
+                return OnnxPairFunction(session, self.model, f.target, f.state, f.reference, f.t_star)
+        return self.function(t)
 
     def images(self, t: int) -> tuple[torch.Tensor, torch.Tensor]:
         """Frames t-1 and t, (1, 3, H, W) each, in [0, 1]."""

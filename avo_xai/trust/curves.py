@@ -23,6 +23,7 @@ import torch
 from scipy.integrate import trapezoid
 
 from avo_xai.errors import AvoXaiError, NumericalError
+from avo_xai.trust._imputation_pool import solve_fills
 from avo_xai.trust.road import RoadFills, _impute, _one_blas_thread
 
 #: ``(prev, cur) -> F``: (B, 3, H, W) images in [0, 1] each -> (B,) target values, e.g. an
@@ -357,14 +358,16 @@ def faithfulness_of_maps(forward: PairForward, prev, cur, base_prev, base_cur,
                          maps: Mapping[str, tuple], frame: int = 0, *, patch: int = 8, steps: int = 20,
                          kinds: Sequence[str] = KINDS, orders: Sequence[str] = ORDERS,
                          replacements: Sequence[str] = REPLACEMENTS, n_random: int = 5, sigma: float = 0.01,
-                         seed: int = 0, batch: int = 32,
-                         on_imputation: ImputationProgress | None = None) -> dict[str, FaithfulnessCurves]:
+                         seed: int = 0, batch: int = 32, on_imputation: ImputationProgress | None = None,
+                         workers: int | None = None) -> dict[str, FaithfulnessCurves]:
     """:func:`faithfulness_of_frame` of several maps of one frame (name -> (attr_prev, attr_cur,
     by)), each exactly as if computed alone, at a fraction of the forwards: the random orders do
     not depend on the map, so their curves are computed once for all; every distinct plain pair
     is evaluated once (deletion in one order is insertion in the reverse order); the pairs of all
     curves go through ``forward`` ``batch`` at a time, and ROAD's masks are solved once per frame.
-    ``on_imputation(done, total)`` follows ROAD's imputation (the costly part)."""
+    ``on_imputation(done, total)`` follows ROAD's imputation (the costly part), which ``workers``
+    processes solve ahead of the curves (None: one a core; 1: inline); the curves do not depend
+    on it."""
     names = ("prev", "cur", "base_prev", "base_cur")
     images = [_as_image(a, n) for a, n in zip((prev, cur, base_prev, base_cur), names)]
     x, b = np.stack(images[:2]), np.stack(images[2:4])
@@ -420,7 +423,9 @@ def faithfulness_of_maps(forward: PairForward, prev, cur, base_prev, base_cur,
     road = [run for run in distinct if run.replacement == "road"]
     if road:  # count the masks first, so that a repeated one is solved once
         points = [(run, removed) for run in road for _, removed in _imputed_points(grid, run, counts)]
-        fills = RoadFills(x, patch, Counter(RoadFills.key(i, removed[i]) for _, removed in points for i in range(2)))
+        keys = [RoadFills.key(i, removed[i]) for _, removed in points for i in range(2)]
+        solved = solve_fills(x, patch, list(dict.fromkeys(keys)), workers)  # in the order of first use
+        fills = RoadFills(x, patch, Counter(keys), solved)
         total, done = len(points), [0]
 
         def tick() -> None:
@@ -430,9 +435,12 @@ def faithfulness_of_maps(forward: PairForward, prev, cur, base_prev, base_cur,
 
         if on_imputation is not None:
             on_imputation(0, total)
-        with _one_blas_thread():  # once for all solves (numpy's BLAS only; the forwards are torch's)
-            for run in road:
-                _queue_road(queue, x, b, grid, run, counts, sigma, fills, tick)
+        try:
+            with _one_blas_thread():  # once for all solves (numpy's BLAS only; the forwards are torch's)
+                for run in road:
+                    _queue_road(queue, x, b, grid, run, counts, sigma, fills, tick)
+        finally:
+            solved.close()  # the workers end here, also when a forward fails
     queue.flush()
 
     values = np.append(np.asarray(queue.values, np.float64), np.nan)  # slot -1: undefined

@@ -83,7 +83,7 @@ class FaithfulnessCheck(TrustCheck):
                    leave=False)
         road = _RoadProgress(bar, len(road_frames))
         for t, entries in by_frame.items():
-            forward = ctx.function(t)
+            forward = ctx.pair_forward(t)
             prev, cur = ctx.images(t)
             bp, bc = ctx.baselines(t)
             groups: dict[tuple, dict] = {}

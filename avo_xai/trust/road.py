@@ -421,11 +421,14 @@ class RoadFills:
     """The imputed values of the removed pixels of a pair's two images, keyed by mask: a mask met
     again (deletion at k patches of one order is insertion at n - k of the reversed order, and an
     image whose patches did not change between two points keeps its mask) is solved once, and
-    forgotten after its last expected use. The noise is drawn afresh on every use."""
+    forgotten after its last expected use. The noise is drawn afresh on every use. ``solved``:
+    the fills in the order of first use, solved elsewhere (see ``_imputation_pool``); without it
+    each is solved when first asked for."""
 
-    def __init__(self, x: np.ndarray, patch: int, uses: Counter) -> None:
+    def __init__(self, x: np.ndarray, patch: int, uses: Counter, solved=None) -> None:
         self.x, self.patch, self.uses = x, patch, uses
         self.kept: dict[tuple[int, bytes], tuple[np.ndarray, np.ndarray]] = {}
+        self.solved = solved
 
     @staticmethod
     def key(i: int, removed: np.ndarray) -> tuple[int, bytes]:
@@ -435,7 +438,7 @@ class RoadFills:
         key = self.key(i, removed)
         found = self.kept.get(key)
         if found is None:
-            found = _anchored_fill(self.x[i], removed, self.patch)
+            found = _anchored_fill(self.x[i], removed, self.patch) if self.solved is None else self._next(key)
         left = self.uses.get(key, 1) - 1
         self.uses[key] = left
         if left > 0:
@@ -443,3 +446,10 @@ class RoadFills:
         else:
             self.kept.pop(key, None)
         return found
+
+    def _next(self, key: tuple[int, bytes]) -> tuple[np.ndarray, np.ndarray]:
+        for other, fill in self.solved:
+            if other == key:
+                return fill
+            self.kept[other] = fill  # asked for later
+        raise AvoXaiError("ROAD's fills ran out before the curves did; report this with the patch size")
