@@ -167,6 +167,34 @@ def test_the_effect_depends_on_the_state_only_with_the_edited_context(worlds, ti
     assert np.isnan(summary.loc["delta_trans_m_without_moving", "estimate"])  # every frame has moving objects
 
 
+def test_the_drive_in_the_edited_world_is_scored_against_the_ground_truth(worlds, tiny_checkpoints):
+    """trajectory_errors: the original run's drive is the model's own trajectory over the range
+    (its yaw bias the mean yaw error of its steps), the edited run's differs, and the original
+    context (no drive in an edited world) gives none."""
+    from avo_xai.analyses.counterfactual import trajectory_errors
+    from avo_xai.evaluation.metrics import evaluate_odometry
+    from avo_xai.geometry import integrate_increments, se3_exp, se3_log
+    from avo_xai.models.registry import load_model
+
+    seq = _seq(worlds, "01")
+    model, ckpt = load_model(str(tiny_checkpoints["avo"]), "cpu")
+    iv = intervention_for(seq, parse_edit("remove-moving"))
+    frames = range(1, 30)
+    lived = run_counterfactual({"avo": (model, ckpt)}, seq, frames, iv, context="edited", progress=False)
+    drives = trajectory_errors(lived.effects, seq).set_index("run")
+    assert list(drives.index) == ["original", "edited"] and (drives["frames"] == "1:30").all()
+    e = lived.effects.sort_values("frame")
+    xi = e[[f"orig_xi_{i}" for i in range(6)]].to_numpy()
+    gt = np.asarray(seq.poses)[0:30]
+    expected = evaluate_odometry(gt, np.asarray(integrate_increments(se3_exp(xi), gt[0])))
+    assert drives.loc["original", "ate_rmse_m"] == pytest.approx(expected.ate_rmse_m)
+    yaw_gt = np.degrees(se3_log(seq.relative_poses()[0:29])[:, 4])
+    assert drives.loc["original", "yaw_bias_deg"] == pytest.approx(np.mean(np.degrees(xi[:, 4]) - yaw_gt))
+    assert drives.loc["edited", "ate_rmse_m"] != pytest.approx(drives.loc["original", "ate_rmse_m"])
+    kept = run_counterfactual({"avo": (model, ckpt)}, seq, range(20, 24), iv, progress=False)
+    assert trajectory_errors(kept.effects, seq).empty
+
+
 class RenderedMoving:
     """The moving-object masks of a generated sequence (its dynamic folder)."""
 

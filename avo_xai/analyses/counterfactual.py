@@ -116,6 +116,9 @@ class CounterfactualRun:
     def differences(self) -> pd.DataFrame:
         return effect_differences(self.effects, seed=self.seed)
 
+    def trajectory_errors(self) -> pd.DataFrame:
+        return trajectory_errors(self.effects, self.sequence)
+
 
 # -- estimates ----------------------------------------------------------------------------------------
 def _frames_chw(frames: tuple[EditedFrame, EditedFrame], size: tuple[int, int]) -> np.ndarray:
@@ -172,6 +175,45 @@ def effect_rows(name: str, frames: list[int], xi_orig: np.ndarray, xi_edit: np.n
         for i in range(6):
             out[f"{tag}_xi_{i}"] = xi[:, i]
     return out
+
+
+#: the columns of trajectory_errors.csv
+TRAJECTORY_COLUMNS = ("edit", "model", "run", "frames", "path_length_m", "t_rel_percent", "r_rel_deg_per_100m",
+                      "ate_rmse_m", "yaw_bias_deg")
+
+
+def trajectory_errors(effects: pd.DataFrame, sequence) -> pd.DataFrame:
+    """With ``context="edited"`` (the model's life in the edited world), each model's trajectory
+    over the range from the original and from the edited frames, against the ground truth: the
+    KITTI segment errors (NaN on a path shorter than the first segment length), ATE and the mean
+    yaw error a frame (the heading bias). Empty for the original context, where the edited steps
+    do not make a drive, or without ground truth."""
+    from avo_xai.evaluation.metrics import evaluate_odometry
+    from avo_xai.geometry import integrate_increments, se3_log
+
+    rows = []
+    edited = effects[effects["context"] == "edited"] if len(effects) else effects
+    if not len(edited) or not sequence.has_ground_truth:
+        return pd.DataFrame(columns=TRAJECTORY_COLUMNS)
+    poses, rel = np.asarray(sequence.poses, np.float64), sequence.relative_poses()
+    for (edit, model), g in edited.groupby(["edit", "model"], sort=False):
+        g = g.sort_values("frame")
+        frames = g["frame"].to_numpy()
+        if len(frames) < 2 or np.any(np.diff(frames) != 1):
+            continue  # a drive needs consecutive frames
+        gt = poses[frames[0] - 1:frames[-1] + 1]
+        gt_yaw = np.degrees(se3_log(rel[frames - 1])[:, 4])
+        for run, tag in (("original", "orig"), ("edited", "edited")):
+            xi = g[[f"{tag}_xi_{i}" for i in range(6)]].to_numpy(np.float64)
+            est = np.asarray(integrate_increments(se3_exp(xi), gt[0]))
+            m = evaluate_odometry(gt, est)
+            rows.append({"edit": edit, "model": model, "run": run, "frames": f"{frames[0]}:{frames[-1] + 1}",
+                         "path_length_m": m.path_length_m,
+                         "t_rel_percent": np.nan if m.t_rel_percent is None else m.t_rel_percent,
+                         "r_rel_deg_per_100m": np.nan if m.r_rel_deg_per_100m is None else m.r_rel_deg_per_100m,
+                         "ate_rmse_m": m.ate_rmse_m,
+                         "yaw_bias_deg": float(np.mean(np.degrees(xi[:, 4]) - gt_yaw))})
+    return pd.DataFrame(rows, columns=TRAJECTORY_COLUMNS)
 
 
 def _area(frame: EditedFrame) -> float:
@@ -460,6 +502,14 @@ def report_sections(folder: ResultFolder, layout: Layout) -> list[Section]:
                                                "bootstrap)", index=False)],
         figures=[Figure(folder.png_uri(timeline), "the effect of each frame beside the moving-object area")]
         if timeline.is_file() else [])]
+    drives = folder.csv("trajectory_errors.csv", required=False)
+    if drives is not None and len(drives):
+        sections.append(Section("The drive with and without the edit", text=[
+            ("Each model's trajectory over the range, from the original frames and from the edited world, against "
+             "the ground truth: t_rel and r_rel are the KITTI segment errors (100-800 m; n/a on a shorter path), "
+             "yaw_bias_deg the mean yaw error a frame (negative: it turns right more than the truth). What the "
+             "edit takes away that the error loses is what the objects cost the model.")],
+            tables=[table(drives, "per edit, model and run", index=False)]))
     moved = folder.csv("moved_attribution.csv", required=False)
     if moved is not None and len(moved):
         means = moved.groupby(["edit", "model"], sort=False)[["orig_share_on_edited", "edited_share_on_edited",
@@ -579,6 +629,9 @@ def write_counterfactual(run: CounterfactualRun, out, source) -> Path:
         diffs = run.differences()
         if len(diffs):
             w.table("effect_differences.csv", diffs)
+        drives = run.trajectory_errors()
+        if len(drives):
+            w.table("trajectory_errors.csv", drives)
         records = []
         for iv in run.interventions:
             written = _written(run, iv)
@@ -610,4 +663,4 @@ def write_counterfactual(run: CounterfactualRun, out, source) -> Path:
 
 
 __all__ = ["CONTEXTS", "STATISTICS", "CounterfactualRun", "effect_differences", "effect_rows", "effect_summary",
-           "moved_attribution", "run_counterfactual", "slug", "write_counterfactual"]
+           "moved_attribution", "run_counterfactual", "slug", "trajectory_errors", "write_counterfactual"]
