@@ -287,3 +287,29 @@ def test_synth_cli_end_to_end(tmp_path, capsys):
 
 def test_corner_table_is_a_cube():
     assert _CORNERS.shape == (8, 3) and np.all(np.abs(_CORNERS) == 1)
+
+
+def test_denser_traffic_worlds_hold_more_moving_agents_and_live_apart(tmp_path, monkeypatch):
+    """``train --extra-seeds SEEDxK``: K scales the moving traffic of that world (the same
+    streets and drive), and the denser world is cached in a folder of its own."""
+    monkeypatch.setenv(builtin.CACHE_ENV, str(tmp_path))
+    moving = {}
+    for k in (0.0, 1.0, 3.0):
+        world = SyntheticSequence(builtin.builtin_spec("07", seed=2029, traffic=k))
+        moving[k] = sum(int((a.speed > MOVING_SPEED).sum()) for a in world.agents)  # agent-frames in motion
+    assert moving[0.0] < moving[1.0] < moving[3.0]
+    assert moving[3.0] > 2 * moving[1.0]
+    dirs = {builtin.builtin_dir(2029), builtin.builtin_dir(2029, 3.0), builtin.builtin_dir(2029, 2.5)}
+    assert len(dirs) == 3 and builtin.builtin_dir(2029) == builtin.builtin_dir(2029, 1.0)
+    with pytest.raises(Exception, match="between 0 and"):
+        builtin.builtin_spec("07", traffic=9.0)
+
+
+def test_extra_seeds_parse_traffic_multipliers():
+    from avo_xai.cli.train_cmd import parse_worlds
+    from avo_xai.errors import AvoXaiError
+
+    assert parse_worlds("2027,2029x2.5") == [(2027, 1.0), (2029, 2.5)]
+    for bad in ("2027,abc", "2029x", "2029x-1", "2029x9"):
+        with pytest.raises(AvoXaiError, match="--extra-seeds"):
+            parse_worlds(bad)

@@ -48,7 +48,8 @@ from avo_xai.cli._common import camera_option, device_option, kitti_root_option,
                    "cannot predict).")
 @click.option("--extra-seeds", default=None,
               help="Also train on the training sequences of more built-in worlds, rendered with these "
-                   "generator seeds (comma-separated; built-in data only).")
+                   "generator seeds (comma-separated; built-in data only). SEEDxK renders that world with K "
+                   "times the moving traffic, e.g. 2029x2.5.")
 @click.option("--precision", type=click.Choice(["fp32", "bf16"]), default="fp32", show_default=True,
               help="bf16: the encoder under bfloat16 autocast (the LSTM, head and loss stay float32); "
                    "1.9x faster steps measured on a CPU with AMX, 13x slower on one without "
@@ -104,15 +105,14 @@ def train(arch, config_name, kitti_root, train_seqs, camera, epochs, batch_size,
 
         if not source.builtin:
             raise AvoXaiError("--extra-seeds renders more built-in worlds; it does not combine with --kitti-root")
-        try:
-            seeds = [int(v) for v in split_list(extra_seeds, "--extra-seeds")]
-        except ValueError:
-            raise AvoXaiError(f"--extra-seeds {extra_seeds!r}: give integers, e.g. 2027,2028") from None
+        worlds = parse_worlds(extra_seeds)
+        seeds = [sd for sd, _ in worlds]
         if BUILTIN_SEED in seeds or len(set(seeds)) != len(seeds):
             raise AvoXaiError(f"--extra-seeds {extra_seeds}: seeds must differ from each other and from the "
                               f"built-in seed {BUILTIN_SEED}")
-        extra_roots = tuple(str(ensure_builtin(seqs, seed=sd)) for sd in seeds)
-        label = f"built-in synthetic data (seeds {', '.join(str(v) for v in [BUILTIN_SEED, *seeds])})"
+        extra_roots = tuple(str(ensure_builtin(seqs, seed=sd, traffic=k)) for sd, k in worlds)
+        names = [str(BUILTIN_SEED)] + [str(sd) if k == 1.0 else f"{sd} with {k:g}x traffic" for sd, k in worlds]
+        label = f"built-in synthetic data (seeds {', '.join(names)})"
     settings = TrainSettings(arch=arch, config=config, train_seqs=tuple(seqs), data_root=str(source.root),
                              data_label=label, extra_roots=extra_roots, camera=camera, epochs=epochs, batch_size=batch_size,
                              min_len=min_len, max_len=max_len, lr=lr, patience=patience, flip=flip, seed=seed,
@@ -137,3 +137,22 @@ def train(arch, config_name, kitti_root, train_seqs, camera, epochs, batch_size,
         for seq, m in metrics.items():
             click.echo(f"  sequence {seq}: t_rel {m['t_rel_percent']}%  r_rel {m['r_rel_deg_per_100m']} deg/100m")
     click.echo(f"wrote {out}")
+
+
+def parse_worlds(text: str) -> list[tuple[int, float]]:
+    """``--extra-seeds``: SEED or SEEDxK (K: the traffic multiplier), comma-separated."""
+    from avo_xai.data.builtin import MAX_TRAFFIC
+    from avo_xai.errors import AvoXaiError
+
+    worlds = []
+    for item in split_list(text, "--extra-seeds"):
+        seed, times, dense = item.lower().partition("x")
+        try:
+            world = (int(seed), float(dense) if times else 1.0)
+        except ValueError:
+            raise AvoXaiError(f"--extra-seeds {text!r}: give integer seeds, each optionally xK for K times the "
+                              "traffic, e.g. 2027,2028,2029x2.5") from None
+        if not 0.0 <= world[1] <= MAX_TRAFFIC:
+            raise AvoXaiError(f"--extra-seeds {item}: the traffic multiplier must lie between 0 and {MAX_TRAFFIC:g}")
+        worlds.append(world)
+    return worlds

@@ -23,6 +23,7 @@ from avo_xai.errors import DataError
 CACHE_ENV = "AVO_XAI_CACHE"
 BUILTIN_SEED = 2026
 BUILTIN_SIZE = (128, 416)  # H, W: KITTI's aspect ratio at a third of its resolution
+MAX_TRAFFIC = 5.0  # a denser world is mostly traffic jam
 TRAIN_SEQUENCES = ("00", "01", "02", "08", "09")
 TEST_SEQUENCES = ("03", "04", "05", "06", "07", "10")
 BUILTIN_FRAMES = {
@@ -42,21 +43,26 @@ def cache_dir() -> Path:
     return root
 
 
-def builtin_dir(seed: int = BUILTIN_SEED) -> Path:
-    """KITTI root of the built-in set; other seeds are other worlds of the same generator (extra
-    training data, see ``avo-xai train --extra-seeds``)."""
+def builtin_dir(seed: int = BUILTIN_SEED, traffic: float = 1.0) -> Path:
+    """KITTI root of the built-in set; other seeds are other worlds of the same generator, and
+    ``traffic`` scales how much moving traffic they hold (extra training data, see ``avo-xai
+    train --extra-seeds``)."""
     h, w = BUILTIN_SIZE
-    return cache_dir() / "builtin" / f"v{GENERATOR_VERSION}-seed{seed}-{h}x{w}"
+    dense = "" if traffic == 1.0 else f"-traffic{traffic:g}"
+    return cache_dir() / "builtin" / f"v{GENERATOR_VERSION}-seed{seed}{dense}-{h}x{w}"
 
 
-def builtin_spec(seq: str, seed: int = BUILTIN_SEED) -> SequenceSpec:
+def builtin_spec(seq: str, seed: int = BUILTIN_SEED, traffic: float = 1.0) -> SequenceSpec:
     seq = f"{int(seq):02d}"
     if seq not in BUILTIN_FRAMES:
         known = ", ".join(sorted(BUILTIN_FRAMES))
         raise DataError(f"the built-in data has no sequence {seq} (it has {known}); "
                         "give --kitti-root for KITTI sequences 11-21")
     h, w = BUILTIN_SIZE
-    return SequenceSpec(seq=seq, n_frames=BUILTIN_FRAMES[seq], height=h, width=w, seed=seed)
+    if not 0.0 <= traffic <= MAX_TRAFFIC:
+        raise DataError(f"traffic density {traffic:g}: give a multiplier between 0 and {MAX_TRAFFIC:g} (1: as in "
+                        "the built-in set)")
+    return SequenceSpec(seq=seq, n_frames=BUILTIN_FRAMES[seq], height=h, width=w, seed=seed, traffic=traffic)
 
 
 @contextlib.contextmanager
@@ -77,10 +83,10 @@ def _locked(root: Path) -> Iterator[None]:
 
 
 def ensure_builtin(sequences: Iterable[str] | None = None, progress: bool = True,
-                   seed: int = BUILTIN_SEED) -> Path:
+                   seed: int = BUILTIN_SEED, traffic: float = 1.0) -> Path:
     """Render whatever of the requested built-in sequences is missing; return the KITTI root."""
-    root = builtin_dir(seed)
-    wanted = [builtin_spec(s, seed) for s in (sequences if sequences is not None else BUILTIN_FRAMES)]
+    wanted = [builtin_spec(s, seed, traffic) for s in (sequences if sequences is not None else BUILTIN_FRAMES)]
+    root = builtin_dir(seed, traffic)
     missing = [s for s in wanted if not _complete(root, s)]
     if missing:
         with _locked(root):
