@@ -507,8 +507,8 @@ def report_sections(folder: ResultFolder, layout: Layout) -> list[Section]:
         sections.append(Section("The drive with and without the edit", text=[
             ("Each model's trajectory over the range, from the original frames and from the edited world, against "
              "the ground truth: t_rel and r_rel are the KITTI segment errors (100-800 m; n/a on a shorter path), "
-             "yaw_bias_deg the mean yaw error a frame (negative: it turns right more than the truth). What the "
-             "edit takes away that the error loses is what the objects cost the model.")],
+             "yaw_bias_deg the mean yaw error a frame (negative: it turns right more than the truth). The error "
+             "that the edited run no longer makes is what the removed objects cost the model.")],
             tables=[table(drives, "per edit, model and run", index=False)]))
     moved = folder.csv("moved_attribution.csv", required=False)
     if moved is not None and len(moved):
