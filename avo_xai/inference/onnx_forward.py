@@ -35,6 +35,8 @@ class OnnxPairFunction:
     state and reference held, through an onnxruntime session of the model's step (inputs pair, h,
     c; outputs the native step output and the new state). No gradients: a forward for curves."""
 
+    pairs_per_call = 64  # onnxruntime's throughput still grows past 32 pairs a call
+
     def __init__(self, session, model, target, state, reference=None, t_star=None) -> None:
         held = state_tensors(state)
         if len(held) != 2:

@@ -96,7 +96,8 @@ class FaithfulnessCheck(TrustCheck):
                     found = faithfulness_of_maps(forward, prev[0].numpy(), cur[0].numpy(), bp[0].numpy(),
                                                  bc[0].numpy(), maps, frame=t, patch=trust.patch,
                                                  steps=trust.curve_steps, replacements=replacements,
-                                                 n_random=trust.n_random, seed=trust.seed + t, batch=PAIRS_PER_CALL,
+                                                 n_random=trust.n_random, seed=trust.seed + t,
+                                                 batch=getattr(forward, "pairs_per_call", PAIRS_PER_CALL),
                                                  on_imputation=road.pairs if ctx.progress else None)
                 for method, c in found.items():
                     aucs[method].append(c.auc_table(model=ctx.name, method=method))
