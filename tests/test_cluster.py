@@ -145,7 +145,10 @@ def _saliency_cmd(kitti_mini, tiny_checkpoints, out, *extra) -> list[str]:
 
 
 def _cached_frames(cache: Path) -> int:
-    return sum(1 for p in (cache / "attributions").rglob("*.npz") if "states" not in p.parts)
+    """Finished cache entries: a write in progress is a hidden temporary (``.KEY.PID.tmp.npz``)
+    until it is renamed, and a kill can leave one behind."""
+    return sum(1 for p in (cache / "attributions").rglob("*.npz")
+               if "states" not in p.parts and not p.name.startswith("."))
 
 
 def _wait_for(cond, proc, timeout=240.0):
