@@ -52,3 +52,28 @@ def test_a_model_that_exports_nothing_has_no_session():
         pass
 
     assert onnx_pair_session(Plain(), None) is None
+
+
+def test_weights_without_a_hash_are_exported_afresh_not_taken_from_the_cache(tmp_path, monkeypatch):
+    """Two networks of the same architecture and size whose cards carry no hash must not share
+    one cached export: each session computes its own network's F."""
+    from avo_xai.models.protocol import ModelCard
+    from avo_xai.models.registry import load_model
+
+    monkeypatch.setenv("AVO_XAI_CACHE", str(tmp_path))
+    model, card = load_model("avo")
+    h, w = card.input_size
+    other, _ = load_model("avo")
+    with torch.no_grad():
+        for p in other.parameters():
+            p.mul_(0.9)
+    bare = ModelCard(kind="python", arch=card.arch, path=None, sha256=None, input_size=(h, w))
+    state = model.zero_state(1, torch.zeros(1))
+    target = resolve_target("trans_norm")
+    prev, cur = torch.rand(2, 3, h, w), torch.rand(2, 3, h, w)
+    for net in (model, other):
+        f = OnnxPairFunction(onnx_pair_session(net, bare), net, target, state)
+        with torch.no_grad():
+            expected = ExplainedFunction(net, target, state=state)(prev, cur).numpy()
+        assert np.allclose(f(prev, cur).numpy(), expected, rtol=1e-4, atol=1e-5)
+    assert not (tmp_path / "onnx").exists() or not any((tmp_path / "onnx").iterdir())  # nothing cached

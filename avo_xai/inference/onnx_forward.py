@@ -26,8 +26,15 @@ def onnx_pair_session(model, card):
     opts = ort.SessionOptions()
     opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
-    return ort.InferenceSession(str(cached_onnx(model, card)), sess_options=opts,
-                                providers=["CPUExecutionProvider"])
+    if getattr(card, "sha256", None):  # the export cache is keyed by the weights' hash
+        return ort.InferenceSession(str(cached_onnx(model, card)), sess_options=opts,
+                                    providers=["CPUExecutionProvider"])
+    import tempfile
+    from pathlib import Path
+
+    with tempfile.TemporaryDirectory(prefix="avo-xai-onnx-") as tmp:  # weights without a hash: never cached
+        path = model.export_onnx(Path(tmp) / "step.onnx", tuple(card.input_size))
+        return ort.InferenceSession(str(path), sess_options=opts, providers=["CPUExecutionProvider"])
 
 
 class OnnxPairFunction:

@@ -1,7 +1,7 @@
 """ROAD's fills solved in worker processes while the main process runs the model.
 
 The cell solver of :mod:`avo_xai.trust.road` is bound by Python and single-threaded, and a ROAD
-frame solves over a thousand masks, so on a machine with several cores the masks of a frame are
+frame solves hundreds of masks, so on a machine with several cores the masks of a frame are
 split over forked workers, in the order the curves will ask for them. A fill is a pure function
 of the image and the mask, so the curves are the same as when solved inline (the noise is still
 drawn in the main process, in the same order). Forked, not spawned: a spawned worker would import
@@ -18,7 +18,7 @@ import numpy as np
 
 from avo_xai.trust.road import _anchored_fill
 
-#: masks a task: large enough that sending the image costs little beside the solves
+#: masks a task: enough that a task's round trip costs little beside its solves
 MASKS_PER_TASK = 24
 #: below this many masks a frame, solving inline is faster than shipping the work
 MIN_MASKS = 2 * MASKS_PER_TASK
