@@ -1,9 +1,10 @@
 """Forward-only speed of one recurrent step: torch eager against onnxruntime, side by side.
 
-    python benchmarks/forward_bench.py [--config paper] [--size 192x640] [--repeats 30]
+    python benchmarks/forward_bench.py [--config paper] [--size 192x640] [--batch 1] [--repeats 30]
 
 Prints ms per step for both backends and the ratio (target: onnxruntime at least 1.8x faster
-for the paper configuration at 192x640), and writes the figures as JSON.
+for the paper configuration at 192x640), and writes the figures as JSON. ``--batch``: pairs a
+step (the trust checks' curves send 64 at a time).
 """
 
 from __future__ import annotations
@@ -42,6 +43,7 @@ def main() -> None:
     ap.add_argument("--config", default="paper")
     ap.add_argument("--arch", default="avo")
     ap.add_argument("--size", default="192x640")
+    ap.add_argument("--batch", type=int, default=1)
     ap.add_argument("--repeats", type=int, default=30)
     ap.add_argument("--threads", type=int, default=os.cpu_count())
     ap.add_argument("--device", default="cpu", help="where torch runs (onnxruntime: the CPU)")
@@ -57,8 +59,8 @@ def main() -> None:
     if model.attention is not None:
         with torch.no_grad():
             model.attention.gamma.fill_(0.5)
-    pair = torch.rand(1, 6, h, w) - 0.5
-    state = model.zero_state(1, pair)
+    pair = torch.rand(args.batch, 6, h, w) - 0.5
+    state = model.zero_state(args.batch, pair)
 
     on_device = copy.deepcopy(model).to(device)
     pair_d, state_d = pair.to(device), tuple(t.to(device) for t in state)
@@ -81,13 +83,14 @@ def main() -> None:
         t_torch, p90_torch = _time(torch_step, args.repeats)
         t_ort, p90_ort = _time(lambda: sess.run(None, feeds), args.repeats)
     ratio = t_torch / t_ort
-    rows = {"config": args.config, "arch": args.arch, "input": f"{h}x{w}", "threads": args.threads,
+    rows = {"config": args.config, "arch": args.arch, "input": f"{h}x{w}", "batch": args.batch, "threads": args.threads,
             "torch_device": str(device),
             "torch_eager_ms": round(t_torch, 2), "torch_eager_p90_ms": round(p90_torch, 2),
             "onnxruntime_ms": round(t_ort, 2), "onnxruntime_p90_ms": round(p90_ort, 2),
             "speedup": round(ratio, 2), "target_speedup": 1.8, "max_abs_difference": err,
             "torch": torch.__version__, "machine": machine_info()}
-    print(f"{args.arch}/{args.config} at {h}x{w}, {args.threads} threads, one step (pair, h, c) -> (xi, h, c)")
+    print(f"{args.arch}/{args.config} at {h}x{w}, {args.threads} threads, one step (pair, h, c) -> (xi, h, c) "
+          f"of {args.batch} pair(s)")
     print(f"  torch eager   {t_torch:8.1f} ms  (p90 {p90_torch:.1f})")
     print(f"  onnxruntime   {t_ort:8.1f} ms  (p90 {p90_ort:.1f})")
     print(f"  speed-up      {ratio:8.2f} x   (target >= 1.8x)   max |difference| {err:.2e}")

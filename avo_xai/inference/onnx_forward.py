@@ -1,7 +1,7 @@
 """The explained function of one frame, forward only, on onnxruntime: the pair forward of the
 faithfulness curves, which evaluate a few hundred perturbed pairs a frame without gradients.
-onnxruntime runs the shipped small networks' step 1.4-1.6x faster than torch eager here
-(benchmarks/results/trust_bench.json); the value is the same function as
+onnxruntime runs the small networks' step faster than torch eager on a CPU
+(benchmarks/results/forward_bench_small_b64_*.json); the value is the same function as
 :class:`~avo_xai.attribution.explained.ExplainedFunction` (to about 1e-7)."""
 
 from __future__ import annotations

@@ -425,7 +425,7 @@ def faithfulness_of_maps(forward: PairForward, prev, cur, base_prev, base_cur,
         points = [(run, removed) for run in road for _, removed in _imputed_points(grid, run, counts)]
         keys = [RoadFills.key(i, removed[i]) for _, removed in points for i in range(2)]
         solved = solve_fills(x, patch, list(dict.fromkeys(keys)), workers)  # in the order of first use
-        fills = RoadFills(x, patch, Counter(keys), solved)
+        fills = RoadFills(Counter(keys), solved)
         total, done = len(points), [0]
 
         def tick() -> None:

@@ -421,14 +421,13 @@ class RoadFills:
     """The imputed values of the removed pixels of a pair's two images, keyed by mask: a mask met
     again (deletion at k patches of one order is insertion at n - k of the reversed order, and an
     image whose patches did not change between two points keeps its mask) is solved once, and
-    forgotten after its last expected use. The noise is drawn afresh on every use. ``solved``:
-    the fills in the order of first use, solved elsewhere (see ``_imputation_pool``); without it
-    each is solved when first asked for."""
+    forgotten after its last expected use. The noise is drawn afresh on every use. ``solved``
+    yields (key, fill) of every distinct mask in the order of first use (``_imputation_pool``
+    solves them, inline or in workers)."""
 
-    def __init__(self, x: np.ndarray, patch: int, uses: Counter, solved=None) -> None:
-        self.x, self.patch, self.uses = x, patch, uses
+    def __init__(self, uses: Counter, solved) -> None:
+        self.uses, self.solved = uses, solved
         self.kept: dict[tuple[int, bytes], tuple[np.ndarray, np.ndarray]] = {}
-        self.solved = solved
 
     @staticmethod
     def key(i: int, removed: np.ndarray) -> tuple[int, bytes]:
@@ -438,7 +437,7 @@ class RoadFills:
         key = self.key(i, removed)
         found = self.kept.get(key)
         if found is None:
-            found = _anchored_fill(self.x[i], removed, self.patch) if self.solved is None else self._next(key)
+            found = self._next(key)
         left = self.uses.get(key, 1) - 1
         self.uses[key] = left
         if left > 0:
