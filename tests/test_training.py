@@ -180,6 +180,40 @@ def test_edited_steps_show_what_their_target_says(synth_root):
         PairEdits(static=0.6, reversed=0.5)
 
 
+def test_static_views_show_two_identical_frames_of_a_new_view_with_no_motion(synth_root):
+    """A static step with a view: both halves equal, a view other than the plain frame, the same
+    view each time the window is made, a zero-motion target; without --static-views no step
+    gets one and the sampler draws the windows it drew before."""
+    from avo_xai.training.data import PairEdits
+
+    data = [load_sequence_data(synth_root, "00", (32, 104), progress=False)]
+    edits = PairEdits(static=0.5, static_views=1.0)
+    sampler = WindowSampler([data[0].n_pairs], 6, 6, 8, 0.2, seed=0, edits=edits)
+    windows = [w for b in sampler.train_batches(0) for w in b]
+    with_views = [w for w in windows if w.views is not None]
+    assert with_views
+    frames = data[0].frames.float() / 255 - 0.5
+    for w in with_views[:4]:
+        assert all((v >= 0) == (k == "static") for k, v in zip(w.edits, w.views))
+        pairs, T = make_batch(data, [w])
+        again, _ = make_batch(data, [w])
+        assert torch.equal(pairs, again)
+        idx = [w.start + o for o in w.frame_offsets()]
+        for j, kind in enumerate(w.edits):
+            if kind != "static":
+                continue
+            assert torch.equal(pairs[0, j, :3], pairs[0, j, 3:])
+            assert (pairs[0, j, :3] - frames[idx[j + 1]]).abs().mean() > 0.01
+            assert -0.5 <= float(pairs[0, j].min()) and float(pairs[0, j].max()) <= 0.5
+            assert torch.equal(T[0, j], torch.eye(4))
+    plain = WindowSampler([data[0].n_pairs], 6, 6, 8, 0.2, seed=0, edits=PairEdits(static=0.5))
+    drawn = [w for b in plain.train_batches(0) for w in b]
+    assert all(w.views is None for w in drawn)
+    assert [(w.start, w.edits) for w in drawn] == [(w.start, w.edits) for w in windows]
+    with pytest.raises(ValueError, match="static_views"):
+        PairEdits(static=0.5, static_views=1.5)
+
+
 @pytest.mark.slow
 def test_training_writes_a_checkpoint_and_resumes(synth_root, tmp_path):
     settings = TrainSettings(arch="avo", config=CONFIGS["tiny"], train_seqs=("00", "01"), data_root=str(synth_root),
@@ -200,7 +234,11 @@ def test_training_writes_a_checkpoint_and_resumes(synth_root, tmp_path):
     # same settings but more epochs: resume continues at epoch 2
     state = torch.load(state_path(out), weights_only=True)
     state["settings"]["epochs"] = 2
+    # a state written before a knob existed resumes while the knob keeps its default, not after
+    del state["settings"]["static_views"]
     torch.save(state, state_path(out))
+    with pytest.raises(Exception, match="other settings"):
+        train(TrainSettings(**{**more.__dict__, "static_views": 0.5}), out, resume=True, progress=False)
     second = train(more, out, resume=True, progress=False)
     assert [h["epoch"] for h in second.history] == [1, 2]
     # resumed seconds continue the first run's clock

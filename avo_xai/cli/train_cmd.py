@@ -43,6 +43,9 @@ from avo_xai.cli._common import camera_option, device_option, kitti_root_option,
               help="Per step: probability of feeding (t, t-1), with the inverse motion as target.")
 @click.option("--black-pairs", type=click.FloatRange(0, 1), default=0.0, show_default=True,
               help="Per step: probability of a black pair, with a zero-motion target.")
+@click.option("--static-views", type=click.FloatRange(0, 1), default=0.0, show_default=True,
+              help="Share of static pairs whose frame is first seen another way (shifted, zoomed, rolled, "
+                   "blurred, textured): identical frames mean no motion whatever the scene.")
 @click.option("--drop-frames", type=click.FloatRange(0, 1), default=0.0, show_default=True,
               help="Per step: probability of skipping a frame (twice the motion at a step the memory "
                    "cannot predict).")
@@ -77,7 +80,8 @@ from avo_xai.cli._common import camera_option, device_option, kitti_root_option,
 def train(arch, config_name, kitti_root, train_seqs, camera, epochs, batch_size, min_len, max_len, len_warmup, lr,
           lr_decay, threads, patience, flip, extra_seeds, input_size, eval_seqs, seed, init, skip, precision,
           ema, loss_weighting, weight_warmup, resume, device, tf32, out, static_pairs=0.0, reversed_pairs=0.0,
-          black_pairs=0.0, drop_frames=0.0, gray=0.0, photometric=0.0) -> None:
+          black_pairs=0.0, drop_frames=0.0, gray=0.0, photometric=0.0,
+          static_views=0.0) -> None:
     """Train a VO model (Adam, random sub-sequences, early stopping on 5 % held-out data)."""
     from avo_xai.cli.synth_cmd import parse_size
     from avo_xai.errors import AvoXaiError
@@ -120,7 +124,8 @@ def train(arch, config_name, kitti_root, train_seqs, camera, epochs, batch_size,
                              init=str(init) if init else None, skip=skip, precision=precision, ema=ema,
                              loss_weighting=loss_weighting, weight_warmup=weight_warmup,
                              static_pairs=static_pairs, reversed_pairs=reversed_pairs, black_pairs=black_pairs,
-                             drop_frames=drop_frames, gray=gray, photometric=photometric)
+                             drop_frames=drop_frames, gray=gray, photometric=photometric,
+                             static_views=static_views)
     if tf32 and dev.type == "cuda":
         import torch
 

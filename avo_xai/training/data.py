@@ -58,16 +58,21 @@ class PairEdits:
     steps give the memory a motion it cannot predict, with the target that the pair shows:
     ``static`` (frame t twice: no motion), ``reversed`` ((t, t-1): the inverse motion),
     ``black`` (both frames black: no motion seen, so none estimated), and ``drop`` (the step
-    skips a frame: twice the motion, at a random step of the window).
+    skips a frame: twice the motion, at a random step of the window). ``static_views`` is the
+    share of static steps whose frame is first seen through a random :class:`StaticView`: the
+    target stays exactly zero whatever the view, so the network learns that two identical frames
+    mean no motion for scenes and framings the training worlds do not show (an earlier DeepVO
+    gave 0.13 m a frame for a static real KITTI pair and 0.01 m for a built-in one).
     """
 
     static: float = 0.0
     reversed: float = 0.0
     black: float = 0.0
     drop: float = 0.0
+    static_views: float = 0.0
 
     def __post_init__(self) -> None:
-        for name in ("static", "reversed", "black", "drop"):
+        for name in ("static", "reversed", "black", "drop", "static_views"):
             v = getattr(self, name)
             if not 0.0 <= v <= 1.0:
                 raise ValueError(f"pair edit probability {name}={v} is not in [0, 1]")
@@ -95,6 +100,14 @@ class PairEdits:
                 edits = tuple(str(k) for k in kinds)
         return offsets, edits
 
+    def draw_views(self, rng: np.random.Generator, edits: tuple[str, ...] | None) -> tuple[int, ...] | None:
+        """A :class:`StaticView` seed for each static step that gets one (-1 elsewhere), or None."""
+        if not self.static_views or edits is None or EDIT_STATIC not in edits:
+            return None
+        seeds = tuple(int(rng.integers(2**31)) if k == EDIT_STATIC and rng.random() < self.static_views else -1
+                      for k in edits)
+        return seeds if any(v >= 0 for v in seeds) else None
+
 
 @dataclass(frozen=True)
 class Window:
@@ -104,6 +117,7 @@ class Window:
     stride: int = 1  # frames per step: 2 skips every other frame (the motion of a faster drive)
     offsets: tuple[int, ...] | None = None  # frame of each step's end from ``start`` (length + 1)
     edits: tuple[str, ...] | None = None  # per step: "" or a PairEdits kind
+    views: tuple[int, ...] | None = None  # per step: a StaticView seed for a static step, or -1
 
     @property
     def span(self) -> int:
@@ -162,6 +176,8 @@ class WindowSampler:
         """About one pass over the training pairs: batches of same-length windows (lengths drawn
         from min_len..max_len, or a smaller ``max_len`` for this epoch)."""
         rng = np.random.default_rng(epoch_seed)
+        # the views draw from their own stream, so that the windows stay those of a run without them
+        view_rng = np.random.default_rng([epoch_seed, 7919])
         top = self.max_len if max_len is None else max(self.min_len, min(max_len, self.max_len))
         batches, covered = [], 0
         while covered < self.n_train_pairs:
@@ -173,12 +189,13 @@ class WindowSampler:
                 seqs = rng.choice(len(starts), size=self.batch_size, p=weights / weights.sum())
                 batch = [Window(int(s), int(rng.choice(starts[s])), length, stride) for s in seqs]
             else:
-                batch = [self._edited_window(rng, length, stride) for _ in range(self.batch_size)]
+                batch = [self._edited_window(rng, length, stride, view_rng) for _ in range(self.batch_size)]
             batches.append(batch)
             covered += length * self.batch_size
         return batches
 
-    def _edited_window(self, rng: np.random.Generator, length: int, stride: int) -> Window:
+    def _edited_window(self, rng: np.random.Generator, length: int, stride: int,
+                       view_rng: np.random.Generator) -> Window:
         offsets, edits = self.edits.draw(rng, length)
         if offsets is not None and stride > 1:  # a skipping batch keeps its stride on every step
             offsets = tuple(int(v) * stride for v in offsets)
@@ -186,7 +203,8 @@ class WindowSampler:
         starts = self._starts[span]
         weights = np.array([len(p) for p in starts], float)
         s = int(rng.choice(len(starts), p=weights / weights.sum()))
-        return Window(s, int(rng.choice(starts[s])), length, stride, offsets, edits)
+        start = int(rng.choice(starts[s]))
+        return Window(s, start, length, stride, offsets, edits, self.edits.draw_views(view_rng, edits))
 
     def val_batches(self) -> list[list[Window]]:
         """Fixed tiling of the held-out blocks into windows of max_len (the last may be shorter)."""
@@ -244,6 +262,41 @@ class Photometric:
         return x.clamp(0.0, 1.0)
 
 
+@dataclass(frozen=True)
+class StaticView:
+    """A random framing and optics of one image: an affine warp (shift, zoom, roll), an upside-down
+    view, blur and an identical texture over both frames of a static pair. A real camera sees
+    scenes laid out unlike the training worlds; for a static pair any view is exact (no motion)."""
+
+    seed: int
+
+    def __call__(self, image: torch.Tensor) -> torch.Tensor:
+        """(3, H, W) in [0, 1] -> the same image seen another way, in [0, 1]."""
+        rng = np.random.default_rng(self.seed)
+        _, h, w = image.shape
+        zoom = float(np.exp(rng.uniform(np.log(0.8), np.log(1.4))))
+        angle = float(np.deg2rad(rng.uniform(-6.0, 6.0)))
+        c, s = np.cos(angle) / zoom, np.sin(angle) / zoom
+        theta = torch.tensor([[c, -s * h / w, rng.uniform(-0.3, 0.3)],
+                              [s * w / h, c, rng.uniform(-0.3, 0.3)]], dtype=torch.float32)
+        if rng.random() < 0.15:
+            theta[1] = -theta[1]
+        grid = torch.nn.functional.affine_grid(theta[None], [1, 3, h, w], align_corners=False)
+        x = torch.nn.functional.grid_sample(image[None], grid, padding_mode="reflection", align_corners=False)
+        if rng.random() < 0.4:  # defocus or motion blur of the whole view
+            sigma = float(rng.uniform(0.5, 1.5))
+            r = int(np.ceil(2 * sigma))
+            k = torch.exp(-torch.arange(-r, r + 1, dtype=torch.float32) ** 2 / (2 * sigma**2))
+            k = (k / k.sum()).view(1, 1, 1, -1).expand(3, 1, 1, -1)
+            x = torch.nn.functional.conv2d(torch.nn.functional.pad(x, (r, r, 0, 0), mode="replicate"), k, groups=3)
+            x = torch.nn.functional.conv2d(torch.nn.functional.pad(x, (0, 0, r, r), mode="replicate"),
+                                           k.transpose(-1, -2), groups=3)
+        if rng.random() < 0.5:  # fine texture the renderer does not draw (foliage, gravel), on both frames
+            g = torch.Generator().manual_seed(int(rng.integers(2**31)))
+            x = x + float(rng.uniform(0.03, 0.15)) * (torch.rand((1, 1, h, w), generator=g) - 0.5)
+        return x[0].clamp(0.0, 1.0)
+
+
 def make_batch(data: list[SequenceData], windows: list[Window], flip: np.ndarray | None = None,
                gray: np.ndarray | None = None, photometric: list[Photometric | None] | None = None):
     """Stack windows into network input pairs (B, T, 6, H, W) (the FlowNet convention of avo-xai's
@@ -260,10 +313,12 @@ def make_batch(data: list[SequenceData], windows: list[Window], flip: np.ndarray
             images = photometric[k](images)
         f = default_preprocess(images)
         p = torch.cat([f[:-1], f[1:]], dim=1)
+        views = w.views or (-1,) * w.length
         T = torch.stack([_motion(d.T_star, a, b) for a, b in zip(idx[:-1], idx[1:])])
         for j, kind in enumerate(w.edits or ()):
             if kind == EDIT_STATIC:  # frame t twice: no motion
-                p[j] = torch.cat([f[j + 1], f[j + 1]])
+                same = f[j + 1] if views[j] < 0 else default_preprocess(StaticView(views[j])(images[j + 1]))
+                p[j] = torch.cat([same, same])
                 T[j] = eye
             elif kind == EDIT_REVERSED:  # (t, t-1): the inverse motion
                 p[j] = torch.cat([f[j + 1], f[j]])

@@ -7,7 +7,7 @@ import json
 import os
 import time
 import warnings
-from dataclasses import asdict, dataclass, field
+from dataclasses import MISSING, asdict, dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
@@ -74,10 +74,11 @@ class TrainSettings:
     reversed_pairs: float = 0.0
     black_pairs: float = 0.0
     drop_frames: float = 0.0
+    static_views: float = 0.0  # share of static steps seen through a random StaticView
 
     def pair_edits(self) -> PairEdits:
         return PairEdits(static=self.static_pairs, reversed=self.reversed_pairs, black=self.black_pairs,
-                         drop=self.drop_frames)
+                         drop=self.drop_frames, static_views=self.static_views)
 
     def to_dict(self) -> dict:
         """The settings as plain JSON values (provenance, the training state, resume checks)."""
@@ -318,7 +319,11 @@ def _read_resume_state(settings: TrainSettings, spath: Path) -> dict:
     if not spath.is_file():
         raise AvoXaiError(f"nothing to resume: {spath} does not exist; drop --resume to start afresh")
     state = read_state(spath)
-    if state["settings"] != settings.to_dict():
+    # a knob added since the state was written counts as unchanged while it keeps its default
+    defaults = {f.name: f.default for f in fields(TrainSettings) if f.default is not MISSING}
+    stored = {**{k: v for k, v in settings.to_dict().items() if k not in state["settings"]
+                 and k in defaults and v == defaults[k]}, **state["settings"]}
+    if stored != settings.to_dict():
         raise AvoXaiError(f"{spath} was written with other settings; resume with the same options "
                           "or drop --resume")
     return state
