@@ -6,6 +6,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 
@@ -102,7 +103,7 @@ class PairEdits:
 
     def draw_views(self, rng: np.random.Generator, edits: tuple[str, ...] | None) -> tuple[int, ...] | None:
         """A :class:`StaticView` seed for each static step that gets one (-1 elsewhere), or None."""
-        if not self.static_views or edits is None or EDIT_STATIC not in edits:
+        if not self.static_views or edits is None:
             return None
         seeds = tuple(int(rng.integers(2**31)) if k == EDIT_STATIC and rng.random() < self.static_views else -1
                       for k in edits)
@@ -203,8 +204,8 @@ class WindowSampler:
         starts = self._starts[span]
         weights = np.array([len(p) for p in starts], float)
         s = int(rng.choice(len(starts), p=weights / weights.sum()))
-        start = int(rng.choice(starts[s]))
-        return Window(s, start, length, stride, offsets, edits, self.edits.draw_views(view_rng, edits))
+        return Window(s, int(rng.choice(starts[s])), length, stride, offsets, edits,
+                      self.edits.draw_views(view_rng, edits))
 
     def val_batches(self) -> list[list[Window]]:
         """Fixed tiling of the held-out blocks into windows of max_len (the last may be shorter)."""
@@ -283,14 +284,12 @@ class StaticView:
             theta[1] = -theta[1]
         grid = torch.nn.functional.affine_grid(theta[None], [1, 3, h, w], align_corners=False)
         x = torch.nn.functional.grid_sample(image[None], grid, padding_mode="reflection", align_corners=False)
-        if rng.random() < 0.4:  # defocus or motion blur of the whole view
+        if rng.random() < 0.4:  # a defocused view
             sigma = float(rng.uniform(0.5, 1.5))
-            r = int(np.ceil(2 * sigma))
-            k = torch.exp(-torch.arange(-r, r + 1, dtype=torch.float32) ** 2 / (2 * sigma**2))
-            k = (k / k.sum()).view(1, 1, 1, -1).expand(3, 1, 1, -1)
-            x = torch.nn.functional.conv2d(torch.nn.functional.pad(x, (r, r, 0, 0), mode="replicate"), k, groups=3)
-            x = torch.nn.functional.conv2d(torch.nn.functional.pad(x, (0, 0, r, r), mode="replicate"),
-                                           k.transpose(-1, -2), groups=3)
+            size = 2 * int(np.ceil(2 * sigma)) + 1
+            blurred = cv2.GaussianBlur(x[0].permute(1, 2, 0).numpy(), (size, size), sigma,
+                                       borderType=cv2.BORDER_REPLICATE)
+            x = torch.from_numpy(blurred).permute(2, 0, 1)[None]
         if rng.random() < 0.5:  # fine texture the renderer does not draw (foliage, gravel), on both frames
             g = torch.Generator().manual_seed(int(rng.integers(2**31)))
             x = x + float(rng.uniform(0.03, 0.15)) * (torch.rand((1, 1, h, w), generator=g) - 0.5)

@@ -319,11 +319,11 @@ def _read_resume_state(settings: TrainSettings, spath: Path) -> dict:
     if not spath.is_file():
         raise AvoXaiError(f"nothing to resume: {spath} does not exist; drop --resume to start afresh")
     state = read_state(spath)
+    want = settings.to_dict()
     # a knob added since the state was written counts as unchanged while it keeps its default
     defaults = {f.name: f.default for f in fields(TrainSettings) if f.default is not MISSING}
-    stored = {**{k: v for k, v in settings.to_dict().items() if k not in state["settings"]
-                 and k in defaults and v == defaults[k]}, **state["settings"]}
-    if stored != settings.to_dict():
+    added = {k: want[k] for k in want.keys() - state["settings"].keys() if defaults.get(k, MISSING) == want[k]}
+    if {**added, **state["settings"]} != want:
         raise AvoXaiError(f"{spath} was written with other settings; resume with the same options "
                           "or drop --resume")
     return state
