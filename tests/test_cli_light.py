@@ -46,8 +46,53 @@ def test_the_zoo_cards_describe_the_shipped_weights():
     assert cards is not None, "weights/cards.json is missing or stale: run python benchmarks/zoo_cards.py"
     fresh = {r["name"]: r for r in zoo.entries()}
     for card in cards:
-        for key in ("arch", "config", "sha256", "parameters", "metrics", "epochs", "training_data"):
+        for key in ("arch", "config", "sha256", "parameters", "metrics", "epochs", "training_data",
+                    "training_command", "training_minutes_per_round"):
             assert card[key] == fresh[card["name"]][key], key
+
+
+def test_the_shipped_pair_was_trained_by_one_recipe():
+    """Both cards give the command of every round, and the two differ only in the model, so that
+    the paper's comparison of AVO and DeepVO is fair and the pair can be trained again."""
+    import re
+
+    from avo_xai.cli.zoo_cmd import _cards
+
+    cards = {c["name"]: c for c in _cards()}
+    recipes = {}
+    for name, card in cards.items():
+        commands = card["training_command"]
+        assert commands and all(c.startswith(f"avo-xai train --model {card['arch']} ") for c in commands)
+        assert len(card["training_minutes_per_round"]) == len(commands)
+        assert all(m > 0 for m in card["training_minutes_per_round"])
+        recipes[name] = [re.sub(rf"(?<![\w-]){card['arch']}(?![\w])", "MODEL", c.removeprefix("avo-xai train "))
+                         for c in commands]
+    assert recipes["avo"] == recipes["deepvo"]
+
+
+def test_training_command_rebuilds_every_setting():
+    """The command rebuilt from a run's stored settings parses back to the same settings."""
+    import shlex
+
+    from avo_xai.models.vonet.config import get_config
+    from avo_xai.training.command import training_command
+    from avo_xai.training.trainer import TrainSettings
+
+    settings = TrainSettings(arch="deepvo", config=get_config("small"), train_seqs=("00", "02"),
+                             data_root="/c/builtin/v4-seed2026-128x416", data_label="built-in",
+                             extra_roots=("/c/builtin/v4-seed2027-128x416", "/c/builtin/v4-seed2029-traffic2.5-128x416"),
+                             epochs=7, lr=5e-5, lr_decay=True, flip=0.5, static_views=0.8, skip=0.25,
+                             init="w/deepvo-v1.pt", threads=1, seed=41)
+    args = shlex.split(training_command(settings.to_dict(), out="r/deepvo.pt"))
+    flags = {"--lr-decay"}
+    opts = {a: args[i + 1] for i, a in enumerate(args) if a.startswith("--") and a not in flags}
+    assert args[:4] == ["avo-xai", "train", "--model", "deepvo"]
+    assert opts["--extra-seeds"] == "2027,2029x2.5" and "--kitti-root" not in opts
+    assert opts["--epochs"] == "7" and float(opts["--lr"]) == 5e-5 and opts["--static-views"] == "0.8"
+    assert opts["--skip"] == "0.25" and opts["--init"] == "w/deepvo-v1.pt" and opts["--seed"] == "41"
+    assert "--lr-decay" in args and args[-2:] == ["--out", "r/deepvo.pt"]
+    real = shlex.split(training_command({**settings.to_dict(), "data_root": "/data/kitti", "extra_roots": []}))
+    assert real[real.index("--kitti-root") + 1] == "/data/kitti" and "--extra-seeds" not in real
 
 
 def test_a_stale_card_falls_back_to_the_weights(tmp_path, monkeypatch):
