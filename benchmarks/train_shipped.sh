@@ -22,12 +22,12 @@ COMMON=(--config small --extra-seeds 2027,2028,2029x2.5 --min-len 1 --max-len 8 
 LOOK=(--epochs 12 --lr 2e-4 --skip 0.25 --seed 40)
 SETTLE=(--epochs 6 --lr 5e-5 --seed 41 --eval-seqs 03,04,05,06,07,10)
 
-# one round of one model: skipped when finished (its history is written last), resumed when
+# one round of one model: skipped when finished (its history is written at the end), resumed when
 # its training state is there, started otherwise
 round() {
     local model=$1 name=$2 init=$3; shift 3
     local out="$OUT/$model-$name.pt"
-    if [[ -f "$out.history.json" && ! -f "$out.state" ]]; then
+    if [[ -f "$out.history.json" ]]; then  # written once, when the round ends
         echo "$(date -Is) $model $name: done already ($out)"; return 0
     fi
     local resume=(); [[ -f "$out.state" ]] && resume=(--resume)

@@ -41,14 +41,17 @@ def test_the_zoo_cards_describe_the_shipped_weights():
     """weights/cards.json is what `avo-xai zoo` lists: it must be the weights' own record."""
     from avo_xai.cli.zoo_cmd import _cards
     from avo_xai.models.vonet import zoo
+    from avo_xai.training.command import training_commands
 
     cards = _cards()
     assert cards is not None, "weights/cards.json is missing or stale: run python benchmarks/zoo_cards.py"
     fresh = {r["name"]: r for r in zoo.entries()}
     for card in cards:
         for key in ("arch", "config", "sha256", "parameters", "metrics", "epochs", "training_data",
-                    "training_command", "training_minutes_per_round"):
+                    "training_minutes_per_round"):
             assert card[key] == fresh[card["name"]][key], key
+        assert card["training_command"] == training_commands(zoo.load(card["name"])[1].provenance,
+                                                             zoo.ZOO[card["name"]])
 
 
 def test_the_shipped_pair_was_trained_by_one_recipe():

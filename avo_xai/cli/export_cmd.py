@@ -20,7 +20,8 @@ def export(spec: str, out: Path, input_size: str | None) -> None:
     from avo_xai.models.capabilities import exports_onnx
     from avo_xai.models.registry import display_name, load_model
 
-    check_output_file(out, model_files(spec))  # never over the checkpoint; writable, before the export
+    # never over the checkpoint or a file avo-xai did not write; writable, before the export
+    check_output_file(out, model_files(spec), kind="onnx")
     model, card = load_model(spec)
     if not exports_onnx(model):
         raise CheckpointError(f"--model {spec}: {display_name(spec, card)} has no ONNX export (the export_onnx "

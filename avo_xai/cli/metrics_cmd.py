@@ -7,7 +7,8 @@ from pathlib import Path
 
 import click
 
-from avo_xai._fs import atomic_file, check_output_file
+from avo_xai import __version__
+from avo_xai._fs import OUTPUT_KEY, atomic_file, check_output_file
 from avo_xai.evaluation.alignment import ALIGN_MODES
 from avo_xai.evaluation.metrics import OdometryMetrics, evaluate_pose_files
 
@@ -52,14 +53,15 @@ def render_table(metrics: OdometryMetrics) -> str:
               default=None, help="Also write the metrics as JSON to this file.")
 def metrics(gt_path: Path, est_path: Path, align: str, json_path: Path | None) -> None:
     """KITTI odometry metric (t_rel, r_rel), ATE and 1-frame RPE of EST against GT."""
-    if json_path is not None:  # never over a pose file; writable, before the evaluation
-        check_output_file(json_path, [gt_path, est_path], what="--json")
+    if json_path is not None:  # never over a pose file or a file avo-xai did not write; before the evaluation
+        check_output_file(json_path, [gt_path, est_path], what="--json", kind="metrics-json")
     result = evaluate_pose_files(gt_path, est_path, align=align)
     click.echo(f"{est_path} against {gt_path}")
     click.echo(render_table(result))
     if json_path is not None:
-        payload = {"gt_file": str(gt_path), "est_file": str(est_path), **result.to_dict()}
-        with atomic_file(json_path) as fh:
+        payload = {OUTPUT_KEY: "metrics-json", "avo_xai_version": __version__, "gt_file": str(gt_path),
+                   "est_file": str(est_path), **result.to_dict()}
+        with atomic_file(json_path, kind="metrics-json", what="--json") as fh:
             json.dump(payload, fh, indent=2, allow_nan=False)
             fh.write("\n")
         click.echo(f"wrote {json_path}")

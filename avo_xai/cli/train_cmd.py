@@ -95,9 +95,11 @@ def train(arch, config_name, kitti_root, train_seqs, camera, epochs, batch_size,
     if min_len > max_len:
         raise AvoXaiError(f"--min-len {min_len} exceeds --max-len {max_len}")
     eval_ids = parse_seqs(eval_seqs, "--eval-seqs") if eval_seqs else None  # a bad value fails before training
-    from avo_xai.cli._output import check_output_file, data_inputs
+    from avo_xai.cli._output import data_inputs
+    from avo_xai.training.trainer import check_outputs
 
-    check_output_file(out, [init, *data_inputs(kitti_root)])  # never over --init or the data; before training
+    # never over --init, the data or a file avo-xai did not write (checkpoint, state, history); before training
+    check_outputs(out, [init, *data_inputs(kitti_root)], resume)
     seqs = parse_seqs(train_seqs, "--train-seqs")
     config = get_config(config_name)
     if input_size:

@@ -81,3 +81,13 @@ def training_command(settings: dict, out: str | None = None) -> str:
     if out is not None:
         args += ["--out", out]
     return shlex.join(args)
+
+
+def training_commands(provenance: dict, out: str) -> list[str]:
+    """The ``avo-xai train`` command of every round that made a checkpoint (its provenance),
+    first to last; a round's output is the next round's ``--init``, the last one's is ``out``."""
+    from avo_xai.models.vonet.zoo import training_stages
+
+    stages = [st for st in training_stages(provenance) if st["settings"]]
+    outs = [nxt["settings"].get("init") for nxt in stages[1:]] + [out]
+    return [training_command(st["settings"], o) for st, o in zip(stages, outs)]

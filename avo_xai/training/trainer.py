@@ -7,6 +7,7 @@ import json
 import os
 import time
 import warnings
+from collections.abc import Sequence
 from dataclasses import MISSING, asdict, dataclass, field, fields
 from pathlib import Path
 
@@ -14,7 +15,8 @@ import numpy as np
 import torch
 from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
-from avo_xai._fs import atomic_file
+from avo_xai import __version__
+from avo_xai._fs import OUTPUT_KEY, TRAINING_STATE_FORMAT, atomic_file, check_output_file
 from avo_xai._hardware import cpu_has_native_bf16
 from avo_xai._progress import tqdm
 from avo_xai.errors import AvoXaiError, CheckpointError, DataError, NumericalError
@@ -108,6 +110,27 @@ def state_path(out: Path) -> Path:
     return out.with_name(out.name + ".state")
 
 
+def history_path(out: Path) -> Path:
+    """Where the epoch records of the run that wrote ``out`` go when it finishes."""
+    return out.with_name(out.name + ".history.json")
+
+
+def check_outputs(out: str | os.PathLike, inputs: Sequence[str | os.PathLike | None] = (),
+                  resume: bool = False) -> Path:
+    """Check the checkpoint ``out`` and its side files before any work; returns ``out`` absolute.
+
+    Each may exist only as an earlier avo-xai output of its own kind (checkpoint, training state,
+    history), which a run replaces; anything else (a user's file of any name, a checkpoint of
+    another project) raises :class:`~avo_xai.errors.OutputError`. With ``resume`` the state is
+    left to the resume checks, which read it."""
+    path = check_output_file(out, inputs, kind="checkpoint")
+    if not resume:
+        check_output_file(state_path(Path(out)), inputs, what=f"--out {out}: its training state",
+                          kind="training-state")
+    check_output_file(history_path(Path(out)), inputs, what=f"--out {out}: its history", kind="training-history")
+    return path
+
+
 def _encoder_dtype(precision: str) -> torch.dtype | None:
     if precision == "fp32":
         return None
@@ -139,7 +162,7 @@ def train(settings: TrainSettings, out: str | os.PathLike, resume: bool = False,
     run = _set_up(settings, Path(out), resume, progress, torch.device(device))
     if run.state is not None:
         _resume(run, run.state)
-    # a fresh run overwrites an existing checkpoint and state; --resume continues instead
+    # a fresh run replaces an earlier avo-xai checkpoint and state (no other file); --resume continues
     stopped_early = False
     for epoch in range(run.start_epoch, settings.epochs):
         running = _train_epoch(run, epoch)
@@ -195,6 +218,7 @@ def _set_up(settings: TrainSettings, out: Path, resume: bool, progress: bool,
         warnings.warn("--precision bf16 on a CPU without AMX or AVX512-BF16: autocast emulates bfloat16 "
                       "there and training runs many times slower (13x measured); use --precision fp32",
                       stacklevel=3)
+    check_outputs(out, [settings.init], resume)  # never over a file avo-xai did not write
     # the state is read before the data, so that a bad file fails at once
     state = _read_resume_state(settings, state_path(out)) if resume else None
     torch.set_num_threads(settings.threads or os.cpu_count() or 1)
@@ -413,8 +437,8 @@ def _validate_and_save(run: _Run, epoch: int, running: float | None) -> bool:
                    + (f" (paper's loss {val_paper[0]:.4f})" if val_paper else "") + ("  (best)" if improved else ""))
     # tensors and plain values only, so that --resume can load it weights-only (the optimiser and
     # schedule hold the learning rate as given, which may be a numpy scalar)
-    with atomic_file(run.spath, "wb") as fh:
-        torch.save({"settings": settings.to_dict(), "model": run.model.state_dict(),
+    with atomic_file(run.spath, "wb", kind="training-state", what="training state") as fh:
+        torch.save({"format": TRAINING_STATE_FORMAT, "settings": settings.to_dict(), "model": run.model.state_dict(),
                     "optimizer": plain(run.opt.state_dict()),
                     "scheduler": plain(run.sched.state_dict()) if run.sched is not None else None,
                     "ema": run.averaged.state_dict() if run.averaged is not None else None,
@@ -436,7 +460,9 @@ def _finish(run: _Run, stopped_early: bool) -> TrainResult:
     sha = save_checkpoint(run.out, run.model, run.mean, run.cov, ckpt.provenance | {
         "epochs": len(history), "history": history, "stopped_early": stopped_early,
         "training_seconds": round(time.perf_counter() - run.t_start, 1)})
-    (run.out.with_name(run.out.name + ".history.json")).write_text(json.dumps(history, indent=1))
+    with atomic_file(history_path(run.out), kind="training-history", what="training history") as fh:
+        json.dump({OUTPUT_KEY: "training-history", "avo_xai_version": __version__, "checkpoint": run.out.name,
+                   "history": history}, fh, indent=1)
     return TrainResult(checkpoint=run.out, sha256=sha, epochs_run=len(history), best_epoch=run.best_epoch,
                        best_val_loss=run.best, seconds=time.perf_counter() - run.t_start, history=history,
                        stopped_early=stopped_early)

@@ -58,15 +58,6 @@ def training_stages(provenance: dict) -> list[dict]:
     return stages[::-1]
 
 
-def training_commands(stages: list[dict], out: str) -> list[str]:
-    """The ``avo-xai train`` command of every round, first to last; a round's output is the next
-    round's ``--init``, the last one's is ``out``."""
-    from avo_xai.training.command import training_command
-
-    outs = [(nxt["settings"] or {}).get("init") for nxt in stages[1:]] + [out]
-    return [training_command(st["settings"], o) for st, o in zip(stages, outs) if st["settings"]]
-
-
 def _paper_val_loss(prov: dict) -> float | None:
     """The paper's validation loss at the kept epoch (a run on learned weights selects by its own)."""
     best = prov.get("best_epoch")
@@ -81,7 +72,7 @@ CARDS_FILE = WEIGHTS_DIR / "cards.json"
 
 def write_cards(extra: dict[str, dict] | None = None) -> Path:
     """Write ``weights/cards.json``: the rows of :func:`entries` with ``extra`` per model (the
-    input-dependence summary ``benchmarks/zoo_cards.py`` measures), which ``avo-xai zoo`` lists
+    input-dependence summary and the training commands ``benchmarks/zoo_cards.py`` adds), which ``avo-xai zoo`` lists
     without loading torch. Run it whenever the shipped weights change; the listing checks each
     file's sha256 against it."""
     import json
@@ -118,7 +109,6 @@ def entries() -> list[dict]:
             "loss_weighting": (prov.get("settings") or {}).get("loss_weighting", "paper"),
             "val_paper_loss": _paper_val_loss(prov),
             "training_minutes": round(sum(st["seconds"] for st in stages) / 60.0, 1),
-            "training_command": training_commands(stages, ZOO[name]),
             "training_minutes_per_round": [round(st["seconds"] / 60.0, 1) for st in stages],
             "metrics": prov.get("metrics", {}), "sha256": ckpt.sha256,
             "size_mb": round(path.stat().st_size / 1e6, 2),
