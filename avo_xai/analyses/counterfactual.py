@@ -21,6 +21,7 @@ how much of it reappears elsewhere.
 from __future__ import annotations
 
 import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -31,7 +32,7 @@ import pandas as pd
 from avo_xai._progress import tqdm
 from avo_xai.analyses.interventions import EditedFrame, Intervention
 from avo_xai.data.frames import resize_rgb
-from avo_xai.errors import AvoXaiError
+from avo_xai.errors import AvoXaiError, DataError
 from avo_xai.geometry import rotation_angle, se3_exp
 from avo_xai.report.folder import Layout, ResultFolder
 from avo_xai.report.html import Figure, Section, table
@@ -53,6 +54,10 @@ EFFECT_COLUMNS = ("moving_area", "edited_area", "orig_trans_m", "edited_trans_m"
                   "orig_yaw_deg", "edited_yaw_deg", "orig_trans_error_m", "edited_trans_error_m",
                   "orig_rot_error_deg", "edited_rot_error_deg", "delta_trans_m", "delta_rot_deg",
                   "trans_error_change_m", "rot_error_change_deg")
+#: effects.csv's flag of a pair whose edit marks pixels (edited_area > 0) but leaves every pixel
+#: of both frames as it was (inpainting with nothing left to fill from, an edit that failed):
+#: its zero effect measures nothing, so the summary leaves it out
+NO_PIXEL_FLAG = "edit_changed_no_pixel"
 
 #: the statistics of the summary, each over the frames of the range (means, or a ratio of means)
 STATISTICS = {
@@ -61,8 +66,9 @@ STATISTICS = {
     "relative_delta_trans": FrameStatistic(("delta_trans_m", "orig_trans_m"), ratio_of_means),
     "trans_error_change_m": FrameStatistic(("trans_error_change_m",), mean),
     "rot_error_change_deg": FrameStatistic(("rot_error_change_deg",), mean),
-    "delta_trans_m_with_moving": FrameStatistic(("delta_trans_m", "with_moving"), ratio_of_means),
-    "delta_trans_m_without_moving": FrameStatistic(("delta_trans_m", "without_moving"), ratio_of_means),
+    "delta_trans_m_with_moving": FrameStatistic(("delta_trans_m", "with_moving"), ratio_of_means, over="with_moving"),
+    "delta_trans_m_without_moving": FrameStatistic(("delta_trans_m", "without_moving"), ratio_of_means,
+                                                   over="without_moving"),
 }
 STATISTIC_WORDS = {
     "delta_trans_m": "change of the translation (m a frame)",
@@ -95,6 +101,9 @@ class CounterfactualRun:
     original_maps: dict[str, Any] = field(default_factory=dict)  # model -> AttributionResult
     edited_maps: dict[tuple[str, str], Any] = field(default_factory=dict)  # (edit, model) -> AttributionResult
     moved: pd.DataFrame | None = None
+    #: (edit, model, run) -> the drive over the range, (len(frames) + 1, 4, 4) poses relative to
+    #: frame ``frames.start - 1``, by the model's own composition (context "edited" only)
+    drives: dict[tuple[str, str, str], np.ndarray] = field(default_factory=dict)
     settings: Any = None
     seconds: dict[str, float] = field(default_factory=dict)
     seed: int = 0
@@ -117,7 +126,7 @@ class CounterfactualRun:
         return effect_differences(self.effects, seed=self.seed)
 
     def trajectory_errors(self) -> pd.DataFrame:
-        return trajectory_errors(self.effects, self.sequence)
+        return trajectory_errors(self.effects, self.sequence, self.drives)
 
 
 # -- estimates ----------------------------------------------------------------------------------------
@@ -145,14 +154,18 @@ def _motion(xi: np.ndarray) -> np.ndarray:
 
 
 def effect_rows(name: str, frames: list[int], xi_orig: np.ndarray, xi_edit: np.ndarray, sequence,
-                moving_area: np.ndarray, edited_area: np.ndarray, edit: str, context: str) -> pd.DataFrame:
+                moving_area: np.ndarray, edited_area: np.ndarray, edit: str, context: str,
+                no_pixel: np.ndarray | None = None) -> pd.DataFrame:
     """The rows of effects.csv for one model: estimates (as xi and in words), their errors
-    against the ground truth (NaN without it) and the changes."""
+    against the ground truth (NaN without it) and the changes. ``no_pixel``: per frame, whether
+    the pair's edit marked pixels but changed none (:data:`NO_PIXEL_FLAG`; False when None)."""
     from avo_xai.evaluation.prediction import yaw_deg
 
     est_o, est_e = _motion(xi_orig), _motion(xi_edit)
     out = pd.DataFrame({"model": name, "frame": frames, "edit": edit, "context": context,
-                        "moving_area": moving_area, "edited_area": edited_area})
+                        "moving_area": moving_area, "edited_area": edited_area,
+                        NO_PIXEL_FLAG: np.zeros(len(frames), bool) if no_pixel is None
+                        else np.asarray(no_pixel, bool)})
     for tag, est in (("orig", est_o), ("edited", est_e)):
         out[f"{tag}_trans_m"] = np.linalg.norm(est[:, :3, 3], axis=1)
         out[f"{tag}_tz_m"] = est[:, 2, 3]
@@ -177,17 +190,25 @@ def effect_rows(name: str, frames: list[int], xi_orig: np.ndarray, xi_edit: np.n
     return out
 
 
+#: what yaw_bias_deg is, in the report; yaw is positive for a right turn (evaluation/prediction.py)
+YAW_BIAS_WORDS = ("yaw_bias_deg the mean yaw error a frame, estimate minus truth (positive: it turns right more, or "
+                  "left less, than the truth; negative: left more, or right less)")
+
 #: the columns of trajectory_errors.csv
 TRAJECTORY_COLUMNS = ("edit", "model", "run", "frames", "path_length_m", "t_rel_percent", "r_rel_deg_per_100m",
                       "ate_rmse_m", "yaw_bias_deg")
 
 
-def trajectory_errors(effects: pd.DataFrame, sequence) -> pd.DataFrame:
+def trajectory_errors(effects: pd.DataFrame, sequence,
+                      drives: dict[tuple[str, str, str], np.ndarray] | None = None) -> pd.DataFrame:
     """With ``context="edited"`` (the model's life in the edited world), each model's trajectory
     over the range from the original and from the edited frames, against the ground truth: the
     KITTI segment errors (NaN on a path shorter than the first segment length), ATE and the mean
-    yaw error a frame (the heading bias). Empty for the original context, where the edited steps
-    do not make a drive, or without ground truth."""
+    yaw error a frame (the heading bias; positive: the model turns right more, or left less, than
+    the truth). ``drives``: (edit, model, run) -> poses relative to the frame before the range
+    (:attr:`CounterfactualRun.drives`, the model's own composition, as ``evaluate`` composes
+    them); a drive not in it is the integral of exp(xi) of the effects. Empty for the original
+    context, where the edited steps do not make a drive, or without ground truth."""
     from avo_xai.evaluation.metrics import evaluate_odometry
     from avo_xai.geometry import integrate_increments, se3_log
 
@@ -204,8 +225,10 @@ def trajectory_errors(effects: pd.DataFrame, sequence) -> pd.DataFrame:
         gt = poses[frames[0] - 1:frames[-1] + 1]
         gt_yaw = np.degrees(se3_log(rel[frames - 1])[:, 4])
         for run, tag in (("original", "orig"), ("edited", "edited")):
-            xi = g[[f"{tag}_xi_{i}" for i in range(6)]].to_numpy(np.float64)
-            est = np.asarray(integrate_increments(se3_exp(xi), gt[0]))
+            xi = g[[f"{tag}_xi_{i}" for i in range(6)]].to_numpy(np.float64, copy=True)
+            own = (drives or {}).get((edit, model, run))
+            est = (gt[0] @ own if own is not None and len(own) == len(gt)
+                   else np.asarray(integrate_increments(se3_exp(xi), gt[0])))
             m = evaluate_odometry(gt, est)
             rows.append({"edit": edit, "model": model, "run": run, "frames": f"{frames[0]}:{frames[-1] + 1}",
                          "path_length_m": m.path_length_m,
@@ -220,37 +243,79 @@ def _area(frame: EditedFrame) -> float:
     return float(frame.changed.mean())
 
 
+class _Unchanged:
+    """Whether edited frames are the original frames, pixel for pixel (each original frame read
+    once, only for frames whose pair the edit marks)."""
+
+    def __init__(self, sequence) -> None:
+        self.sequence, self._same = sequence, {}
+
+    def __call__(self, frame: int, edited: EditedFrame) -> bool:
+        if frame not in self._same:
+            original = self.sequence.load_rgb(frame)
+            self._same[frame] = edited.rgb.shape == original.shape and np.array_equal(edited.rgb, original)
+        return self._same[frame]
+
+    def pair(self, t: int, prev: EditedFrame, cur: EditedFrame) -> bool:
+        """The pair ending at ``t`` is marked by its edit (some pixel in ``changed``) and yet both
+        of its frames are the originals."""
+        return bool((prev.changed.any() or cur.changed.any()) and self(t - 1, prev) and self(t, cur))
+
+
 def _edited_inputs(intervention: Intervention, sequence, frames: range, sizes, context: str, moving,
                    progress: bool):
     """Per input size: the edited pairs (frame -> (2, 3, H, W) uint8) for ``context="original"``,
     the edited stack of frames 0 through the range for ``"edited"``; and per frame of the range
-    the share of the pair the edit changed and the moving-object share of the original pair."""
+    the share of the pair the edit changed, the moving-object share of the original pair and
+    whether the edit marked pixels of the pair but changed none (:data:`NO_PIXEL_FLAG`)."""
     from avo_xai.inference.frames import FrameStack
 
     native = tuple(sequence.image_size)
+    unchanged = _Unchanged(sequence)
     moving_area = np.array([np.nan if moving is None else
                             0.5 * float(np.mean(moving(t - 1, native)) + np.mean(moving(t, native))) for t in frames])
     if context == "original":
         pairs: dict = {size: {} for size in sizes}
-        edited_area = []
+        edited_area, no_pixel = [], []
         for t in tqdm(frames, desc=f"{intervention.name} pairs", unit="pair", disable=not progress, leave=False):
             pair = intervention.pair(t)
             edited_area.append(0.5 * (_area(pair[0]) + _area(pair[1])))
+            no_pixel.append(unchanged.pair(t, *pair))
             for size in sizes:
                 pairs[size][t] = _frames_chw(pair, size)
-        return pairs, moving_area, np.asarray(edited_area)
+        return pairs, moving_area, np.asarray(edited_area), np.asarray(no_pixel, bool)
     data = {size: np.empty((frames.stop, 3, *size), np.uint8) for size in sizes}
-    changed = {}
+    changed, kept = {}, {}
     for f in tqdm(range(frames.stop), desc=f"{intervention.name} frames", unit="frame", disable=not progress,
                   leave=False):
         fr = intervention.frame(f)
         if f >= frames.start - 1:
-            changed[f] = _area(fr)
+            changed[f], kept[f] = _area(fr), fr
         for size in sizes:
             data[size][f] = resize_rgb(fr.rgb, size).transpose(2, 0, 1)
     stacks = {size: FrameStack(sequence=sequence, frames=range(frames.stop), size=size, data=data[size])
               for size in sizes}
-    return stacks, moving_area, np.array([0.5 * (changed[t - 1] + changed[t]) for t in frames])
+    no_pixel = np.array([unchanged.pair(t, kept[t - 1], kept[t]) for t in frames], bool)
+    return stacks, moving_area, np.array([0.5 * (changed[t - 1] + changed[t]) for t in frames]), no_pixel
+
+
+def _check_changes(intervention: Intervention, frames: range, edited_area: np.ndarray, no_pixel: np.ndarray) -> None:
+    """An edit that marks pixels of every pair of the range and changes none is refused (its
+    zero effect would read as a measurement); some such pairs are a warning, and the summary
+    leaves them out."""
+    if not no_pixel.any():
+        return
+    why = ("inpainting fills the marked pixels from the unmarked ones around them, and masks that cover the whole "
+           "frame leave none; check the masks (--seg-masks or --segmenter)" if not intervention.exact else
+           "the edit left the frames as they were; check the edit")
+    if no_pixel.all():
+        raise DataError(f"--edit {intervention.name} marks {100 * float(np.mean(edited_area)):.0f} % of the pixels "
+                        f"of every pair of frames {frames.start}:{frames.stop} but changes none of them: {why}")
+    flagged = [t for t, f in zip(frames, no_pixel) if f]
+    shown = ", ".join(map(str, flagged[:10])) + (", ..." if len(flagged) > 10 else "")
+    warnings.warn(f"--edit {intervention.name} marks pixels of the pairs ending at frames {shown} ({len(flagged)} of "
+                  f"{len(frames)}) but changes none of them; effects.csv flags them ({NO_PIXEL_FLAG}) and the "
+                  f"summary leaves them out: {why}", stacklevel=3)
 
 
 def run_counterfactual(models: dict[str, tuple[Any, Any]], sequence, frames: range,
@@ -288,11 +353,12 @@ def run_counterfactual(models: dict[str, tuple[Any, Any]], sequence, frames: ran
     edited, areas = {}, {}
     for iv in interventions:
         edited[iv.name], *areas[iv.name] = _edited_inputs(iv, sequence, frames, sizes, context, moving, progress)
+        _check_changes(iv, frames, areas[iv.name][1], areas[iv.name][2])
     T_star = None
     if maps and settings is not None and settings.target_name == "loss" and sequence.has_ground_truth:
         rel = sequence.relative_poses()
         T_star = {t: torch.as_tensor(rel[t - 1], dtype=torch.float32)[None] for t in chosen}
-    rows, original_maps, edited_maps, seconds = [], {}, {}, {}
+    rows, original_maps, edited_maps, seconds, drives = [], {}, {}, {}, {}
     for name, (model, ckpt) in models.items():
         t0 = time.perf_counter()
         size = tuple(ckpt.input_size)
@@ -326,7 +392,11 @@ def run_counterfactual(models: dict[str, tuple[Any, Any]], sequence, frames: ran
             if not (np.isfinite(xi_o).all() and np.isfinite(xi_e).all()):
                 raise AvoXaiError(f"{name}: an estimate on the original or the {iv.name} pairs is NaN or infinite; "
                                   "check the checkpoint and the frames")
-            rows.append(effect_rows(name, chosen, xi_o, xi_e, sequence, *areas[iv.name], iv.name, context))
+            rows.append(effect_rows(name, chosen, xi_o, xi_e, sequence, *areas[iv.name][:2], iv.name, context,
+                                    no_pixel=areas[iv.name][2]))
+            if context == "edited":
+                drives[(iv.name, name, "original")] = _drive(model, ctx, frames)
+                drives[(iv.name, name, "edited")] = _drive(model, ctx_edit, frames)
             if maps:
                 edited_maps[(iv.name, name)] = _attribute_edited(engine, model, stack, inputs, ctx, ctx_edit, frames,
                                                                  T_star, cache, context, data_label, progress)
@@ -335,10 +405,22 @@ def run_counterfactual(models: dict[str, tuple[Any, Any]], sequence, frames: ran
                             effects=pd.concat(rows, ignore_index=True),
                             checkpoints={n: c for n, (_, c) in models.items()}, data_label=data_label,
                             moving_origin=moving_origin, original_maps=original_maps, edited_maps=edited_maps,
-                            settings=settings, seconds=seconds, seed=seed)
+                            settings=settings, seconds=seconds, seed=seed, drives=drives)
     if maps:
         run.moved = moved_attribution(run)
     return run
+
+
+def _drive(model, ctx, frames: range) -> np.ndarray:
+    """The drive over ``frames`` of a context run from the sequence start: the model's own pose
+    composition of every step (as ``evaluate`` composes them), seen from frame ``frames.start - 1``
+    ((len(frames) + 1, 4, 4) poses, the first the identity)."""
+    from avo_xai.inference.predict import model_trajectory
+
+    poses = model_trajectory(model, ctx.xi.detach().double().cpu().numpy(),
+                             ctx.native.detach().double().cpu().numpy(), np.eye(4))
+    poses = poses[frames.start - 1 - ctx.first_frame:frames.stop - ctx.first_frame]
+    return np.linalg.inv(poses[0]) @ poses
 
 
 def _unchanged(stack, inputs, frames: list[int], context: str) -> dict[int, bool]:
@@ -427,9 +509,19 @@ def _with_indicators(effects: pd.DataFrame) -> pd.DataFrame:
     return out
 
 
+def measured(effects: pd.DataFrame) -> pd.DataFrame:
+    """The rows of ``effects`` that measure an edit: without those whose edit marked pixels but
+    changed none (:data:`NO_PIXEL_FLAG`; a table without the column keeps every row)."""
+    if NO_PIXEL_FLAG not in effects.columns:
+        return effects
+    flag = effects[NO_PIXEL_FLAG]
+    flag = flag if flag.dtype == bool else flag.astype(str).str.lower().isin(("true", "1", "1.0"))
+    return effects[~flag.to_numpy()]
+
+
 def _per_edit(effects: pd.DataFrame, fn) -> pd.DataFrame:
     parts = []
-    for edit, g in effects.groupby("edit", sort=False):
+    for edit, g in measured(effects).groupby("edit", sort=False):
         part = fn(_with_indicators(g))
         part.insert(0, "edit", edit)
         parts.append(part)
@@ -479,6 +571,13 @@ def report_sections(folder: ResultFolder, layout: Layout) -> list[Section]:
     summary = folder.csv("effect_summary.csv")
     ivs = _interventions(folder)
     notes = []
+    if NO_PIXEL_FLAG in effects.columns:
+        for edit, g in effects.groupby("edit", sort=False):
+            left_out = sorted(set(g["frame"]) - set(measured(g)["frame"]))
+            if left_out:
+                shown = ", ".join(map(str, left_out[:20])) + (", ..." if len(left_out) > 20 else "")
+                notes.append(f"{edit}: the pairs ending at frames {shown} ({len(left_out)}) are marked by the "
+                             "edit but not changed by it (no pixel differs); the summary leaves them out")
     for iv in ivs:
         if not iv.get("exact", True):
             area = effects.loc[effects["edit"] == iv.get("name"), "edited_area"].mean()
@@ -505,9 +604,10 @@ def report_sections(folder: ResultFolder, layout: Layout) -> list[Section]:
     drives = folder.csv("trajectory_errors.csv", required=False)
     if drives is not None and len(drives):
         sections.append(Section("The drive with and without the edit", text=[
-            ("Each model's trajectory over the range, from the original frames and from the edited world, against "
+            ("Each model's trajectory over the range (composed as evaluate composes it: by the model's own "
+             "composition where it has one), from the original frames and from the edited world, against "
              "the ground truth: t_rel and r_rel are the KITTI segment errors (100-800 m; n/a on a shorter path), "
-             "yaw_bias_deg the mean yaw error a frame (negative: it turns right more than the truth). The error "
+             f"{YAW_BIAS_WORDS}. The error "
              "that the edited run no longer makes is what the removed objects cost the model.")],
             tables=[table(drives, "per edit, model and run", index=False)]))
     moved = folder.csv("moved_attribution.csv", required=False)
@@ -662,5 +762,6 @@ def write_counterfactual(run: CounterfactualRun, out, source) -> Path:
     return Path(out)
 
 
-__all__ = ["CONTEXTS", "STATISTICS", "CounterfactualRun", "effect_differences", "effect_rows", "effect_summary",
-           "moved_attribution", "run_counterfactual", "slug", "trajectory_errors", "write_counterfactual"]
+__all__ = ["CONTEXTS", "NO_PIXEL_FLAG", "STATISTICS", "YAW_BIAS_WORDS", "CounterfactualRun", "effect_differences",
+           "effect_rows", "effect_summary", "measured", "moved_attribution", "run_counterfactual", "slug",
+           "trajectory_errors", "write_counterfactual"]

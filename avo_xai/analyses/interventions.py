@@ -92,8 +92,7 @@ class RenderedIntervention:
         self.world, self.edit, self.sequence = world, edit, sequence
         self.name = edit.name
         self._edited = _FrameCache(self._render_edited)
-        self._original = _FrameCache(self.world.render)
-        self._checked = False
+        self._original = _FrameCache(self._render_original)
 
     @classmethod
     def for_sequence(cls, sequence, edit: SceneEdit) -> RenderedIntervention:
@@ -104,22 +103,25 @@ class RenderedIntervention:
     def edits_context(self) -> bool:
         return self.edit.kind != "freeze-moving"
 
-    def _check_world(self, frame: int) -> None:
-        """The world must render the frames on disk, or an edit would compare two worlds."""
-        if self._checked or self.sequence is None:
-            return
-        disk = self.sequence.load_rgb(frame)
-        if disk.shape != self._original(frame).rgb.shape or not np.array_equal(disk, self._original(frame).rgb):
-            raise DataError(f"{self.sequence.frame_path(frame)} differs from what the generator renders from "
-                            f"{self.sequence.seq_dir / 'synthetic.json'} (edited files, or another generator); "
-                            "regenerate the sequence (avo-xai synth, or delete the built-in data's cache folder)")
-        self._checked = True
+    def _render_original(self, frame: int):
+        """Frame ``frame`` as the generator renders it, checked against the file on disk: the
+        world must render every frame an effect uses as it is there, or an edit would compare
+        two worlds (a frame altered after generation would show its alteration as an effect)."""
+        rendered = self.world.render(frame)
+        if self.sequence is not None:
+            disk = self.sequence.load_rgb(frame)
+            if disk.shape != rendered.rgb.shape or not np.array_equal(disk, rendered.rgb):
+                raise DataError(f"{self.sequence.frame_path(frame)} (frame {frame}) differs from what the generator "
+                                f"renders from {self.sequence.seq_dir / 'synthetic.json'} (edited files, or another "
+                                "generator); regenerate the sequence (avo-xai synth, or delete the built-in data's "
+                                "cache folder)")
+        return rendered
 
     def _render_edited(self, frame: int) -> EditedFrame:
-        self._check_world(frame)
+        original = self._original(frame)  # checked against the disk before the edit is rendered
         ids = self.edit.affected(self.world, frame)
         edited = self.edit.render(self.world, frame)
-        changed = np.isin(self._original(frame).object_id, ids) | np.isin(edited.object_id, ids)
+        changed = np.isin(original.object_id, ids) | np.isin(edited.object_id, ids)
         return EditedFrame(edited.rgb, changed, edited.semantic, edited.dynamic)
 
     def original(self, frame: int) -> EditedFrame:
@@ -137,7 +139,6 @@ class RenderedIntervention:
         if frame < 1:
             raise DataError(f"frame {frame} has no previous frame; start the range at 1")
         if self.edit.kind == "freeze-moving":
-            self._check_world(frame - 1)
             return self.original(frame - 1), self._edited(frame)
         return self._edited(frame - 1), self._edited(frame)
 

@@ -66,6 +66,19 @@ def _own_trajectory(model, own, xi: np.ndarray, natives, start: np.ndarray) -> n
     return poses
 
 
+def model_trajectory(model: VOModel, xi: np.ndarray, natives: np.ndarray | None,
+                     start: np.ndarray | None) -> np.ndarray:
+    """(N+1, 4, 4) float64 poses of N steps from ``start``: the model's own pose composition
+    (``trajectory``, checked) where it has one and the native outputs are known, else the
+    integral of exp(xi). Every trajectory avo-xai builds from a model's steps comes from here,
+    so that two commands give the same drive for the same outputs."""
+    xi = np.asarray(xi, dtype=np.float64)
+    start = np.eye(4) if start is None else np.asarray(start, dtype=np.float64)
+    own = getattr(model, "trajectory", None)
+    poses = _own_trajectory(model, own, xi, natives, start) if own is not None and natives is not None else None
+    return integrate_xi(xi, start=start) if poses is None else poses
+
+
 def predict_sequence(model: VOModel, stack: FrameStack, backend: str = "torch",
                      onnx_path: str | Path | None = None, start_pose: np.ndarray | None = None,
                      batch: int = 16, progress: bool = True) -> SequencePrediction:
@@ -92,10 +105,6 @@ def predict_sequence(model: VOModel, stack: FrameStack, backend: str = "torch",
         bad = int(np.argmax(~np.isfinite(xi).all(axis=1)))
         raise NumericalError(f"{getattr(model, 'arch', 'the model')} produced NaN at frame {stack.frames[bad + 1]} of sequence "
                              f"{stack.sequence.seq}; check the checkpoint and the input images")
-    start = np.eye(4) if start_pose is None else np.asarray(start_pose, float)
-    own = getattr(model, "trajectory", None)
-    poses = _own_trajectory(model, own, xi, natives, start) if own is not None and natives is not None else None
-    if poses is None:
-        poses = integrate_xi(xi, start=start)
+    poses = model_trajectory(model, xi, natives, start_pose)
     return SequencePrediction(seq=stack.sequence.seq, frames=stack.frames, xi=xi, poses=poses,
                               backend=backend, seconds=time.perf_counter() - t0)
