@@ -132,8 +132,7 @@ BAD_MODULES = {
                        "does not depend on the input pair differentiably"),
     "no_grad step": ("n = Net(); f = n.step; n.step = lambda p, s: _nograd(f, p, s); return n",
                      "does not depend on the input pair differentiably"),
-    "input ignored": ("n = Net(); n.step = lambda p, s: (n.w * torch.ones(len(p), 6), None); return n",
-                      "no gradient w.r.t. frame t-1"),
+    # a module that ignores its input is analysed with a warning (tests/test_reliability_contract.py)
     "input_size 0": ("n = Net(); n.input_size = (0, 96); return n", "input_size 0x96 is outside"),
     "input_size negative": ("n = Net(); n.input_size = (-32, 96); return n", "input_size -32x96 is outside"),
     "input_size 120 GB": ("n = Net(); n.input_size = (100000, 100000); return n", "is outside what avo-xai"),

@@ -7,16 +7,12 @@ from avo_xai.errors import AvoXaiError
 
 def load_models(specs: list[str], device=None) -> dict:
     """name -> (model, checkpoint or card) for every ``--models`` entry, on ``device``."""
-    from avo_xai.models.registry import display_name, load_model
+    from avo_xai.models.registry import distinct_names, load_model
 
-    loaded = {}
-    for spec in specs:
-        model, ckpt = load_model(spec, device or "cpu")
-        name = display_name(spec, ckpt)
-        if name in loaded:
-            raise AvoXaiError(f"--models names {name} twice; give each model once")
-        loaded[name] = (model, ckpt)
-    return loaded
+    models = [(spec, *load_model(spec, device or "cpu")) for spec in specs]
+    # models of the same name from different folders are told apart by their folders
+    names = distinct_names([(spec, ckpt) for spec, _, ckpt in models])
+    return {name: (model, ckpt) for name, (_, model, ckpt) in zip(names, models)}
 
 
 def open_sequence(source, seq: str, camera: str | None, frame_range: str | None, target: str | None = None):
@@ -58,9 +54,13 @@ def echo_moving_share(folder) -> None:
     if not path.is_file():
         click.echo("moving-object share: no moving-object masks for this data")
         return
+    from avo_xai.stats.bootstrap import row_note
+
     for _, r in pd.read_csv(path).iterrows():
-        ci = (f" [95 % CI {r['ci_low']:.2f}, {r['ci_high']:.2f}]"
-              if pd.notna(r.get("ci_low")) and pd.notna(r.get("ci_high")) else "")
+        if pd.notna(r.get("ci_low")) and pd.notna(r.get("ci_high")):
+            ci = f" [95 % CI {r['ci_low']:.2f}, {r['ci_high']:.2f}]"
+        else:  # no interval: why, where the folder has interval columns at all
+            ci = f" ({row_note(r)})" if "ci_low" in r else ""
         click.echo(f"{r['model']}: attribution on moving objects {100 * r['mean_share']:.1f}% against "
                    f"{100 * r['mean_area']:.1f}% of the area (ratio {r['share_to_area_ratio']:.2f}{ci}, "
                    f"{int(r['frames_with_moving_objects'])} frames with moving objects)")

@@ -37,7 +37,7 @@ from torch import nn
 
 from avo_xai.errors import CheckpointError
 from avo_xai.geometry.se3 import se3_inverse, se3_log
-from avo_xai.models.contract import check_input_size
+from avo_xai.models.contract import DAMAGED, check_batchnorm_statistics, check_input_size
 from avo_xai.models.protocol import ContextSpec, ModelCard
 from avo_xai.models.registry import file_family, parse_path_spec, stem_name
 
@@ -347,6 +347,7 @@ def load_deepvo_pytorch(path, input_size: tuple[int, int] = DEFAULT_INPUT_SIZE) 
     if hollow:
         raise CheckpointError(f"{path}: {_first(hollow)} claim more values than the file stores (expanded "
                               "tensors); not a saved DeepVO-pytorch state_dict")
+    check_batchnorm_statistics(state, str(path), DAMAGED)
 
     # strict keys against the repository's layout (widths do not change key names)
     expected = set(DeepVOPytorchNet((64, 64), hidden=1, widths=(1,) * len(LAYERS)).state_dict())

@@ -134,10 +134,12 @@ class ModuleAdapter(torch.nn.Module):
     the module returns xi already).
     """
 
-    def __init__(self, module: torch.nn.Module, name: str = "model") -> None:
+    def __init__(self, module: torch.nn.Module, name: str = "model", anchor_pair: bool = False) -> None:
         super().__init__()
         self.module = module
         self.name = name
+        #: keep the pair in the autograd graph as a zero term of the output (see :func:`anchored`)
+        self.anchor_pair = anchor_pair
         size = getattr(module, "input_size", None)
         try:
             size = tuple(size)
@@ -175,7 +177,12 @@ class ModuleAdapter(torch.nn.Module):
             got = f"{len(out)} values" if isinstance(out, tuple) else f"a {type(out).__name__}"
             raise CheckpointError(f"{self.name}: step must return (xi, state), and it returned {got}; see "
                                   "'Explaining your own model' in the README")
-        return out
+        native, state = out
+        if self.anchor_pair and isinstance(native, torch.Tensor) and native.is_floating_point() and (
+                native.dim() >= 1 and native.shape[0] == pair.shape[0]):
+            # one pixel of the pair, times zero, per row: both frames get an exact zero gradient
+            native = native + 0.0 * pair[:, :1, :1, :1].reshape(-1, *[1] * (native.dim() - 1)).to(native.dtype)
+        return native, state
 
     def to_xi(self, native: torch.Tensor, reference: torch.Tensor | None = None) -> torch.Tensor:
         return native if self._to_xi is None else self._to_xi(native, reference)
@@ -184,6 +191,16 @@ class ModuleAdapter(torch.nn.Module):
         """The module's own pose composition, if it defines one (else None: integrate xi)."""
         own = getattr(self.module, "trajectory", None)
         return None if own is None else own(xi, natives, start)
+
+
+def anchored(model: VOModel, name: str = "model") -> VOModel:
+    """``model`` with its pair kept in the autograd graph, for a model whose output does not
+    depend on the pair (a state-only recurrent model): its gradients w.r.t. the frames are then
+    zeros instead of missing, so that attribution, which asks autograd for them, gives zero maps
+    rather than an error. A model that implements the whole protocol is adapted for it."""
+    adapter = model if isinstance(model, ModuleAdapter) else ModuleAdapter(model, name)
+    adapter.anchor_pair = True
+    return adapter
 
 
 def as_vo_model(module: torch.nn.Module, name: str = "model") -> VOModel:

@@ -150,6 +150,57 @@ def display_name(spec: str, card) -> str:
     return head + sep + ":".join(_short(part) for part in rest.split(":")) if sep else _short(name)
 
 
+def _identity(spec: str, card) -> tuple:
+    """What makes two loaded models the same one: their family, files and input size."""
+    files = tuple(str(Path(p).expanduser().resolve()) for p in model_files(spec))
+    return family_for(spec).name, files, tuple(getattr(card, "input_size", ()) or ())
+
+
+def _with_folders(name: str, folders: tuple[str, ...]) -> str:
+    """``name`` with ``folders`` (outermost first) before its model part: monodepth2:a_weights_19."""
+    head, sep, rest = name.partition(":")
+    if not sep:
+        head, rest = "", name
+    model, sep2, tail = rest.partition(":")
+    part = _short("_".join((*folders, model)))
+    return (f"{head}:" if sep else "") + part + (f":{tail}" if sep2 else "")
+
+
+def distinct_names(entries: list[tuple[str, object]]) -> list[str]:
+    """The display names of models loaded together, ``entries`` (spec, checkpoint or card) in
+    order. Different models whose names clash (two folders ``a/weights_19``, ``b/weights_19``)
+    get the shortest suffix of their folders that tells them apart, joined by ``_`` because the
+    names name files (monodepth2:a_weights_19, monodepth2:b_weights_19); the same model twice,
+    or models that no folder tells apart, is a one-line error."""
+    names = [display_name(spec, card) for spec, card in entries]
+    for name in sorted(set(names)):
+        group = [k for k, n in enumerate(names) if n == name]
+        if len(group) < 2:
+            continue
+        ids = [_identity(*entries[k]) for k in group]
+        specs = [entries[k][0] for k in group]
+        for i in range(len(group)):
+            same = next((j for j in range(i + 1, len(group)) if ids[j] == ids[i]), None)
+            if same is not None:
+                raise CheckpointError(f"--models names {name} twice ({specs[i]} and {specs[same]} are the same "
+                                      "model); give each model once")
+        if not all(files for _, files, _ in ids):
+            raise CheckpointError(f"--models names {name} twice ({specs[0]} and {specs[1]}), and no file tells "
+                                  "them apart; give each model once")
+        parents = [Path(files[0]).parent.parts[1:] for _, files, _ in ids]  # the folders, root left out
+        others = set(names) - {name}
+        for depth in range(1, max(len(p) for p in parents) + 1):
+            candidate = [_with_folders(name, p[-depth:]) for p in parents]
+            if len(set(candidate)) == len(candidate) and not others & set(candidate):
+                for k, new in zip(group, candidate):
+                    names[k] = new
+                break
+        else:
+            raise CheckpointError(f"--models names {name} twice ({specs[0]} and {specs[1]}), and their folders do "
+                                  "not tell them apart (another input size of the same files?); give each model once")
+    return names
+
+
 def stem_name(prefix: str, path) -> str:
     """``prefix:stem`` of a file (the display name most families give)."""
     return f"{prefix}:{Path(path).stem}"

@@ -18,7 +18,7 @@ import torch
 
 from avo_xai.errors import CheckpointError
 from avo_xai.models.contract import check_contract, check_target_cov
-from avo_xai.models.protocol import ModelCard, VOModel, as_vo_model
+from avo_xai.models.protocol import ModelCard, VOModel, anchored, as_vo_model
 from avo_xai.models.registry import ModelFamily, register_family, stem_name
 
 DEFAULT_FACTORY = "build"
@@ -102,6 +102,8 @@ def load_python_model(spec: str) -> tuple[VOModel, ModelCard]:
     target_cov = check_target_cov(getattr(net, "target_cov", None), who)
     model.eval()
     report = check_contract(model, who)
+    if report.unread_frames:  # analysed, with zero maps of the frames it does not read
+        model = anchored(model, who)
     register_user_module(module)
     # the file and the weights the factory loaded (from wherever) identify the model's results
     # ... and what the model computes: the factory, the target covariance and the probe's outputs

@@ -53,7 +53,7 @@ from avo_xai.models._resnet import (
     read_weights,
     tensor_entries,
 )
-from avo_xai.models.contract import check_input_size
+from avo_xai.models.contract import DAMAGED, check_batchnorm_statistics, check_input_size
 from avo_xai.models.protocol import ContextSpec, ModelCard
 from avo_xai.models.registry import file_family, parse_path_spec
 
@@ -218,6 +218,7 @@ def load_monodepth2(folder, input_size: tuple[int, int] = DEFAULT_INPUT_SIZE) ->
         depth = ", one frame: the depth encoder (encoder.pth), not the pose encoder" if layout.in_channels == 3 else ""
         raise CheckpointError(f"{enc_path}: encoder.conv1.weight takes {layout.in_channels} channels{depth}; "
                               f"monodepth2's pose encoder takes two frames (num_input_images=2, 6 channels); {FIX}")
+    check_batchnorm_statistics(enc_state, str(enc_path), DAMAGED)
     encoder = build_empty(ResnetEncoder, layout, normalise=True)
     filled = load_strict(encoder, enc_state, enc_path, f"monodepth2 {layout.name} pose encoder", FIX)
 
@@ -225,6 +226,7 @@ def load_monodepth2(folder, input_size: tuple[int, int] = DEFAULT_INPUT_SIZE) ->
     head = dec_state.get("net.3.weight")
     frames = int(head.shape[0]) // 6 if head is not None and head.dim() >= 1 and head.shape[0] % 6 == 0 else 1
     frames = max(frames, 1)
+    check_batchnorm_statistics(dec_state, str(dec_path), DAMAGED)
     decoder = build_empty(PoseDecoder, layout.stage_channels[-1], frames)
     load_strict(decoder, dec_state, dec_path, f"monodepth2 pose decoder (on {layout.name}, 6 outputs for each of "
                 f"{frames} frame{'s' if frames > 1 else ''})", FIX)

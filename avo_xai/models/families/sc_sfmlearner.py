@@ -48,7 +48,7 @@ from avo_xai.models._resnet import (
     read_weights,
     tensor_entries,
 )
-from avo_xai.models.contract import check_input_size
+from avo_xai.models.contract import DAMAGED, check_batchnorm_statistics, check_input_size
 from avo_xai.models.protocol import ContextSpec, ModelCard
 from avo_xai.models.registry import file_family, parse_path_spec, stem_name
 
@@ -228,6 +228,7 @@ def load_sc_sfmlearner(path, input_size: tuple[int, int] = DEFAULT_INPUT_SIZE) -
         depth = ", one frame: the depth network (dispnet), not the pose network" if layout.in_channels == 3 else ""
         raise CheckpointError(f"{path}: encoder.encoder.conv1.weight takes {layout.in_channels} channels{depth}; "
                               "SC-SfMLearner's PoseResNet takes two frames (6 channels); pass its exp_pose file")
+    check_batchnorm_statistics(state, str(path), DAMAGED)
     net = build_empty(PoseResNet, layout)
     filled = load_strict(net, state, path, f"SC-SfMLearner PoseResNet ({layout.name})", FIX)
     model = SCSfMLearnerPose(net, size).eval()

@@ -14,6 +14,7 @@ import torch
 from avo_xai import __version__
 from avo_xai._fs import atomic_file, sha256_of
 from avo_xai.errors import CheckpointError
+from avo_xai.models.contract import check_batchnorm_statistics
 from avo_xai.models.vonet.config import ARCHITECTURES, ModelConfig
 from avo_xai.models.vonet.network import VONet
 
@@ -99,7 +100,8 @@ def plain(value: object) -> object:
 
 def save_checkpoint(path: str | os.PathLike, model: VONet, target_mean: np.ndarray,
                     target_cov: np.ndarray, provenance: dict, extra: dict | None = None) -> str:
-    """Write atomically; returns the file's sha256."""
+    """Write atomically; returns the file's sha256. An existing ``path`` is replaced only when it
+    is an avo-xai checkpoint (:func:`avo_xai._fs.check_replaceable_file`)."""
     # plain values only: load_checkpoint reads weights-only and refuses numpy scalars or paths
     payload = {
         "format": FORMAT,
@@ -116,7 +118,7 @@ def save_checkpoint(path: str | os.PathLike, model: VONet, target_mean: np.ndarr
     if extra:
         payload["extra"] = plain(extra)
     path = Path(path)
-    with atomic_file(path, "wb") as fh:
+    with atomic_file(path, "wb", kind="checkpoint", what="checkpoint") as fh:
         torch.save(payload, fh)
     return sha256_of(path)
 
@@ -159,6 +161,7 @@ def load_checkpoint(path: str | os.PathLike, arch: str | None = None) -> Checkpo
         provenance=_mapping(path, payload, "provenance", {}),
         normalisation=_mapping(path, payload, "normalisation", dict(NORMALISATION)), path=path,
         sha256=sha256_of(path))
+    check_batchnorm_statistics(ckpt.state_dict, str(path), _DAMAGED)
     bad = [k for k, v in ckpt.state_dict.items() if torch.is_floating_point(v) and not torch.isfinite(v).all()]
     if bad:
         raise CheckpointError(f"{path} holds NaN or infinite weights ({bad[0]}); retrain or use "
