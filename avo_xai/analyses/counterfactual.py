@@ -546,8 +546,12 @@ def effect_differences(effects: pd.DataFrame, seed: int = 0) -> pd.DataFrame:
 def report_figures(folder: ResultFolder) -> list[tuple[str, object]]:
     from avo_xai.viz.counterfactual_plot import effect_timeline
 
+    from avo_xai.analyses.object_effects import EACH_OBJECT_EDIT, object_figures
+
     effects = folder.csv("effects.csv")
     p = folder.parameters("seq", "edit")
+    if p["edit"] == EACH_OBJECT_EDIT:  # many rows a frame: the scores' figures tell the story
+        return object_figures(folder)
     return [("effect_timeline", effect_timeline(effects, title=f"sequence {p['seq']}: {p['edit']}"))]
 
 
@@ -601,6 +605,9 @@ def report_sections(folder: ResultFolder, layout: Layout) -> list[Section]:
                                                "bootstrap)", index=False)],
         figures=[Figure(folder.png_uri(timeline), "the effect of each frame beside the moving-object area")]
         if timeline.is_file() else [])]
+    from avo_xai.analyses.object_effects import object_sections, object_viewer_rows
+
+    sections += object_sections(folder, exact=all(iv.get("exact", True) for iv in ivs))
     drives = folder.csv("trajectory_errors.csv", required=False)
     if drives is not None and len(drives):
         sections.append(Section("The drive with and without the edit", text=[
@@ -623,7 +630,8 @@ def report_sections(folder: ResultFolder, layout: Layout) -> list[Section]:
     viewer = (folder / "frames.json").is_file() and not layout.compact
     if viewer:
         sections.append(viewer_section(folder, report_dir=layout.report_dir, viewer_id=layout.viewer_id,
-                                       rows=_viewer_rows(effects)))
+                                       rows=object_viewer_rows(folder) if "object_id" in effects else
+                                       _viewer_rows(effects)))
     if not layout.compact:
         shown = effects[["model", "frame", "edit", "moving_area", "edited_area", "delta_trans_m", "delta_rot_deg",
                          "orig_trans_m", "edited_trans_m", "trans_error_change_m", "rot_error_change_deg"]]

@@ -8,7 +8,9 @@ every box that moves independently of the camera at that frame (what the ``dynam
 mark); ``freeze-moving`` puts each of them where it was one frame earlier, so that the pair
 (t-1, t) shows a rigid world (occlusion kept, independent motion gone); ``remove-class`` drops
 every box of some Cityscapes classes (parked cars too, for ``car``; the trees, for
-``vegetation``). Edits are named by the CLI's strings (:func:`parse_edit`).
+``vegetation``); ``remove-object`` drops the boxes of given object ids (what the instance masks
+number), one object's causal effect at a time. Edits are named by the CLI's strings
+(:func:`parse_edit`).
 """
 
 from __future__ import annotations
@@ -39,14 +41,17 @@ _CITYSCAPES = {lab.name: lab.id for lab in CITYSCAPES_LABELS if lab.id >= 0}
 
 @dataclass(frozen=True)
 class SceneEdit:
-    """An edit: ``kind`` (remove-moving, freeze-moving, remove-class) and, for remove-class, the
-    Cityscapes class names."""
+    """An edit: ``kind`` (remove-moving, freeze-moving, remove-class, remove-object), for
+    remove-class the Cityscapes class names, for remove-object the object ids."""
 
     kind: str
     classes: tuple[str, ...] = ()
+    objects: tuple[int, ...] = ()
 
     @property
     def name(self) -> str:
+        if self.objects:
+            return f"{self.kind}:{','.join(map(str, self.objects))}"
         return f"{self.kind}:{','.join(self.classes)}" if self.classes else self.kind
 
     @property
@@ -60,6 +65,8 @@ class SceneEdit:
             return boxes.take(np.flatnonzero(~boxes.moving))
         if self.kind == "remove-class":
             return boxes.take(np.flatnonzero(~np.isin(boxes.label, self.label_ids)))
+        if self.kind == "remove-object":
+            return boxes.take(np.flatnonzero(~np.isin(boxes.obj, self.objects)))
         if self.kind == "freeze-moving":
             if frame == 0 or not boxes.moving.any():
                 return boxes
@@ -77,6 +84,8 @@ class SceneEdit:
         boxes = world.boxes_at(frame)
         if self.kind == "remove-class":
             hit = np.isin(boxes.label, self.label_ids)
+        elif self.kind == "remove-object":
+            hit = np.isin(boxes.obj, self.objects)
         elif self.kind == "freeze-moving" and frame == 0:
             hit = np.zeros(len(boxes.obj), bool)
         else:
@@ -92,6 +101,11 @@ class SceneEdit:
 
 
 EDIT_KINDS = ("remove-moving", "freeze-moving", "remove-class")
+#: the edit that ``counterfactual`` expands into one ``remove-object`` edit per visible object
+EACH_OBJECT = "remove-each-object"
+#: the classes whose objects ``remove-each-object`` removes one at a time: every object the world
+#: builds from boxes except buildings (removing a facade opens a whole block, not one object)
+OBJECT_CLASSES = tuple(c for c in BOX_CLASSES if c != "building")
 
 
 def parse_edit(text: str) -> SceneEdit:

@@ -70,8 +70,16 @@ def _render_chunk(spec: SequenceSpec, frames: list[int], out_dir: str) -> list[f
         cv2.imwrite(str(out / "image_2" / name), cv2.cvtColor(fr.rgb, cv2.COLOR_RGB2BGR), PNG)
         cv2.imwrite(str(out / "semantic" / name), fr.semantic, PNG)
         cv2.imwrite(str(out / "dynamic" / name), fr.dynamic, PNG)
+        cv2.imwrite(str(out / "instances" / name), instance_image(fr.object_id), PNG)
         areas.append(float((fr.dynamic > 0).mean()))
     return areas
+
+
+def instance_image(object_id: np.ndarray) -> np.ndarray:
+    """A frame's object ids as a 16-bit image (``instances/NNNNNN.png``: 0 on ground and sky)."""
+    if object_id.size and int(object_id.max()) > np.iinfo(np.uint16).max:
+        raise ValueError(f"object id {int(object_id.max())} does not fit a 16-bit instance mask")
+    return object_id.astype(np.uint16)
 
 
 def _write_calib(path: Path, rows: dict[str, np.ndarray]) -> None:
@@ -89,7 +97,7 @@ def write_sequence(spec: SequenceSpec, root: str | os.PathLike, workers: int | N
     final = root / "sequences" / spec.seq
     tmp = root / "sequences" / f".{spec.seq}.partial-{os.getpid()}"
     shutil.rmtree(tmp, ignore_errors=True)
-    for sub in ("image_2", "semantic", "dynamic"):
+    for sub in ("image_2", "semantic", "dynamic", "instances"):
         (tmp / sub).mkdir(parents=True)
     workers = workers or min(2, os.cpu_count() or 1)
     chunks = [list(range(a, min(a + _CHUNK, spec.n_frames))) for a in range(0, spec.n_frames, _CHUNK)]

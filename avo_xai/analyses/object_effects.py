@@ -1,0 +1,580 @@
+"""Each object alone: the causal effect of every object of a pair, and each method's mass on it.
+
+For every frame t of a range, the objects visible in frame t-1 or t are removed one at a time
+and the pair is run again with the recurrent state of the original sequence (the effect of the
+pair alone). The effect of an object is the change of the explained target (``--target``, the
+quantity the maps attribute) when it is removed, with its sign. The maps of the original pair
+are computed once per model and method, and every object's mass is read off them.
+
+Two sources of objects:
+
+- :class:`RenderedObjects`: the built-in world (any sequence the generator wrote), whose
+  instance masks number its objects; each removal is re-rendered, exact, and the renders are
+  cached on disk by world, frame and object;
+- :class:`InpaintedObjects`: real frames, whose objects are the connected components of the
+  vehicle and person classes of segmentation masks, filled by OpenCV's inpainting (approximate).
+
+At the class level each class's mass is set beside the effect of removing the whole class.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import pandas as pd
+
+from avo_xai._progress import tqdm
+from avo_xai.analyses.agreement import OBJECT_COLUMNS, agreement_scores, class_timeline, object_masses
+from avo_xai.data.frames import resize_rgb
+from avo_xai.data.labels import CITYSCAPES_LABELS
+from avo_xai.errors import AvoXaiError
+
+_NAME_OF_ID = {lab.id: lab.name for lab in CITYSCAPES_LABELS if lab.id >= 0}
+_ID_OF_NAME = {name: i for i, name in _NAME_OF_ID.items()}
+#: the classes whose connected components count as objects on real frames
+REAL_OBJECT_CLASSES = ("car", "truck", "bus", "person", "rider", "motorcycle", "bicycle", "train", "caravan",
+                       "trailer")
+#: the edit of every row of a per-object run, as effects.csv names it
+EACH_OBJECT_EDIT = "remove-each-object"
+#: connected components smaller than this share of the frame are not objects (mask noise)
+MIN_OBJECT_AREA = 1e-4
+
+
+@dataclass(frozen=True)
+class VisibleObject:
+    """One object of the pair ending at ``frame``: its id, class, pixels in frames t-1 and t."""
+
+    frame: int
+    object_id: int
+    object_class: str
+    prev: np.ndarray  # (H, W) bool, its pixels in frame t-1
+    cur: np.ndarray  # (H, W) bool, in frame t
+
+    @property
+    def area(self) -> float:
+        """Share of the pair's pixels the object covers (mean over both frames)."""
+        return 0.5 * float(self.prev.mean() + self.cur.mean())
+
+    def bounds(self) -> tuple[int, int, int, int]:
+        """x_min, x_max, y_min, y_max over both frames (pixels of the frame)."""
+        ys, xs = np.nonzero(self.prev | self.cur)
+        return int(xs.min()), int(xs.max()), int(ys.min()), int(ys.max())
+
+
+# -- renders cached on disk --------------------------------------------------------------------------
+class RenderCache:
+    """Edited frames of a generated world, one PNG per (world, frame, edit) under the avo-xai
+    cache folder; an entry that does not decode to the frame's size is rendered again."""
+
+    def __init__(self, seq_dir: Path, root: Path | None = None, enabled: bool = True) -> None:
+        from avo_xai.data.builtin import cache_dir
+        from avo_xai.data.synthetic.writer import GENERATOR_VERSION
+
+        record = (Path(seq_dir) / "synthetic.json").read_bytes()
+        key = hashlib.sha256(GENERATOR_VERSION.encode() + b"\0" + record).hexdigest()[:20]
+        self.folder = (root or cache_dir() / "renders") / key
+        self.enabled = enabled
+        self._warned = False
+
+    def get(self, frame: int, edit: str, shape: tuple[int, ...], make) -> np.ndarray:
+        path = self.folder / f"{frame:06d}-{edit.replace(':', '_').replace(',', '+')}.png"
+        if self.enabled and path.is_file():
+            img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+            if img is not None and img.shape == shape:
+                return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+        rgb = make()
+        if self.enabled:
+            self._put(path, rgb)
+        return rgb
+
+    def _put(self, path: Path, rgb: np.ndarray) -> None:
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp.png")
+            if not cv2.imwrite(str(tmp), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)):
+                raise OSError(f"OpenCV could not write {tmp}")
+            os.replace(tmp, path)
+        except OSError as err:
+            if not self._warned:
+                warnings.warn(f"the render cache {self.folder} cannot be written ({err}); rendering every edited "
+                              "frame afresh", stacklevel=3)
+                self._warned = True
+
+
+class RenderedObjects:
+    """The objects of a generated sequence, removed one at a time by re-rendering."""
+
+    exact = True
+    method = "exact: re-rendered by the generator without the object (what was behind it is drawn)"
+
+    def __init__(self, sequence, cache: bool = True) -> None:
+        from avo_xai.analyses.interventions import RenderedIntervention
+        from avo_xai.data.synthetic.edits import SceneEdit, generated_world
+
+        self.sequence = sequence
+        self.world = generated_world(sequence.seq_dir)
+        # the original frames, each checked against the files on disk before it is used
+        self._originals = RenderedIntervention(self.world, SceneEdit("remove-moving"), sequence)
+        self.renders = RenderCache(sequence.seq_dir, enabled=cache)
+
+    def original(self, frame: int):
+        return self._originals._original(frame)
+
+    def objects(self, frame: int) -> list[VisibleObject]:
+        """The objects of the pair ending at ``frame`` (every class but buildings), largest first."""
+        from avo_xai.data.synthetic.edits import BOX_CLASSES, OBJECT_CLASSES
+
+        wanted = {BOX_CLASSES[c] for c in OBJECT_CLASSES}
+        prev, cur = self.original(frame - 1), self.original(frame)
+        labels = {}
+        for f in (frame - 1, frame):
+            boxes = self.world.boxes_at(f)
+            labels.update(zip(boxes.obj.tolist(), boxes.label.tolist()))
+        ids = np.union1d(np.unique(prev.object_id), np.unique(cur.object_id))
+        found = [VisibleObject(frame, int(i), _NAME_OF_ID[labels[int(i)]], prev.object_id == i, cur.object_id == i)
+                 for i in ids if i > 0 and labels.get(int(i)) in wanted]
+        return sorted(found, key=lambda o: (-o.area, o.object_id))
+
+    def without(self, obj: VisibleObject) -> tuple[np.ndarray, np.ndarray]:
+        """Frames t-1 and t without the object (RGB, the frames' size)."""
+        from avo_xai.data.synthetic.edits import SceneEdit
+
+        edit = SceneEdit("remove-object", objects=(obj.object_id,))
+        return tuple(self._render(f, edit) for f in (obj.frame - 1, obj.frame))
+
+    def without_class(self, frame: int, name: str) -> tuple[np.ndarray, np.ndarray]:
+        from avo_xai.data.synthetic.edits import SceneEdit
+
+        edit = SceneEdit("remove-class", (name,))
+        return tuple(self._render(f, edit) for f in (frame - 1, frame))
+
+    def class_mask(self, frame: int, name: str) -> np.ndarray:
+        """The pixels of Cityscapes class ``name`` in the original frame."""
+        return self.original(frame).semantic == _ID_OF_NAME[name]
+
+    def _render(self, frame: int, edit) -> np.ndarray:
+        shape = (*self.sequence.image_size, 3)
+        self.original(frame)  # the world is checked against the disk before any edit of the frame
+        return self.renders.get(frame, edit.name, shape, lambda: edit.render(self.world, frame).rgb)
+
+
+class InpaintedObjects:
+    """Real frames: objects are connected components of the vehicle and person classes of the
+    masks (``segmentation``: a :class:`~avo_xai.analyses.segmentation.SegmentationSource`); a
+    removed object is filled by OpenCV's inpainting in both frames (in frame t-1 where a
+    component of its class overlaps the object's pixels of frame t, grown a little)."""
+
+    exact = False
+    method = "approximate: inpainted (the removed pixels are filled from the pixels around them, not rendered)"
+
+    def __init__(self, sequence, segmentation, dilate: int = 2, radius: int = 5) -> None:
+        self.sequence, self.segmentation, self.dilate, self.radius = sequence, segmentation, dilate, radius
+        by_name = {c.name.lower(): c.value for c in segmentation.label_set.classes}
+        self._values = {c: by_name[c] for c in REAL_OBJECT_CLASSES if c in by_name}
+        if not self._values:
+            raise AvoXaiError(f"the masks ({segmentation.origin}) have none of the classes whose components are "
+                              f"objects ({', '.join(REAL_OBJECT_CLASSES)}); give masks with vehicle and person "
+                              "classes, or --class-map to name them")
+
+    def class_mask(self, frame: int, name: str) -> np.ndarray:
+        labels = self.segmentation.labels(frame, tuple(self.sequence.image_size))
+        return labels == self._values[name] if name in self._values else np.zeros(labels.shape, bool)
+
+    def _components(self, frame: int) -> list[tuple[str, np.ndarray]]:
+        out = []
+        for name in self._values:
+            n, comp = cv2.connectedComponents(self.class_mask(frame, name).astype(np.uint8), connectivity=8)
+            for k in range(1, n):
+                mask = comp == k
+                if mask.mean() >= MIN_OBJECT_AREA:
+                    out.append((name, mask))
+        return out
+
+    def objects(self, frame: int) -> list[VisibleObject]:
+        kernel = np.ones((2 * self.dilate + 1,) * 2, np.uint8)
+        before = self._components(frame - 1)
+        found = []
+        for k, (name, cur) in enumerate(self._components(frame), start=1):
+            grown = cv2.dilate(cur.astype(np.uint8), kernel).astype(bool)
+            prev = np.zeros_like(cur)
+            for other, mask in before:
+                if other == name and (mask & grown).any():
+                    prev |= mask
+            found.append(VisibleObject(frame, k, name, prev, cur))
+        return sorted(found, key=lambda o: (-o.area, o.object_id))
+
+    def _fill(self, frame: int, mask: np.ndarray) -> np.ndarray:
+        rgb = self.sequence.load_rgb(frame)
+        if not mask.any():
+            return rgb
+        kernel = np.ones((2 * self.dilate + 1,) * 2, np.uint8)
+        grown = cv2.dilate(mask.astype(np.uint8), kernel)
+        return cv2.inpaint(rgb, grown * 255, self.radius, cv2.INPAINT_TELEA)
+
+    def without(self, obj: VisibleObject) -> tuple[np.ndarray, np.ndarray]:
+        return self._fill(obj.frame - 1, obj.prev), self._fill(obj.frame, obj.cur)
+
+    def without_class(self, frame: int, name: str) -> tuple[np.ndarray, np.ndarray]:
+        return tuple(self._fill(f, self.class_mask(f, name)) for f in (frame - 1, frame))
+
+
+# -- the run ------------------------------------------------------------------------------------------
+@dataclass
+class ObjectRun:
+    """Effects of every object (``effects``: one row per model, frame and object), and with
+    methods, each method's mass on every object and class and the scores."""
+
+    effects: pd.DataFrame
+    objects: pd.DataFrame  # objects.csv
+    classes: pd.DataFrame  # per model, method, frame and class: mass and the class removal's effect
+    agreement: pd.DataFrame
+    differences: pd.DataFrame
+    timeline: pd.DataFrame
+    method: str  # how the objects were removed, in words
+    exact: bool
+    frames_without_objects: list[int] = field(default_factory=list)
+    seconds: dict[str, float] = field(default_factory=dict)
+    max_objects: int | None = None
+    visible: dict[int, list[VisibleObject]] = field(default_factory=dict)  # frame -> its objects, largest first
+    maps: dict[tuple[str, str], Any] = field(default_factory=dict)  # (model, method) -> AttributionResult
+
+
+def _cover(mask: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """The share of each map pixel (the model's input size) that a frame-sized mask covers."""
+    h, w = size
+    return cv2.resize(mask.astype(np.float32), (w, h), interpolation=cv2.INTER_AREA)
+
+
+def _pair_tensor(prev: np.ndarray, cur: np.ndarray, size, device):
+    import torch
+
+    x = np.stack([resize_rgb(prev, size).transpose(2, 0, 1), resize_rgb(cur, size).transpose(2, 0, 1)])
+    t = torch.from_numpy(x).float().div_(255.0).to(device)
+    return t[:1], t[1:]
+
+
+def _xi(model, prev, cur, state, reference) -> np.ndarray:
+    """xi of one step on the pair (images (1, 3, H, W) in [0, 1]), the state held."""
+    import torch
+
+    native, _ = model.step(torch.cat([model.preprocess(prev), model.preprocess(cur)], 1), state)
+    return model.to_xi(native, reference)[0].double().cpu().numpy()
+
+
+def _motion_rows(name: str, xi_pairs: list, sequence) -> pd.DataFrame:
+    """The counterfactual's per-pair columns (estimates, errors, changes) of every object's removal."""
+    from avo_xai.analyses.counterfactual import effect_rows
+
+    if not xi_pairs:
+        return pd.DataFrame()
+    frames = [t for t, *_ in xi_pairs]
+    xi_o, xi_e = np.stack([p[1] for p in xi_pairs]), np.stack([p[2] for p in xi_pairs])
+    area = np.array([p[3] for p in xi_pairs])
+    return effect_rows(name, frames, xi_o, xi_e, sequence, np.full(len(frames), np.nan), area, EACH_OBJECT_EDIT,
+                       "original")
+
+
+def run_object_effects(models: dict[str, tuple[Any, Any]], source, frames: range, settings=None,
+                       methods: list[str] | tuple[str, ...] = (), max_objects: int | None = None,
+                       cache=None, classes: bool = True, data_label: str = "", progress: bool = True,
+                       seed: int = 0) -> ObjectRun:
+    """Remove every object of every pair of ``frames`` alone (``source``: :class:`RenderedObjects`
+    or :class:`InpaintedObjects`), measure the target's change per model (name -> (model,
+    checkpoint)), and with ``methods`` score each method's mass against those effects."""
+    import time
+
+    import torch
+
+    from avo_xai.attribution.engine import AttributionSettings, SequenceExplainer
+    from avo_xai.inference.frames import FrameStack
+    from avo_xai.inference.recurrent import run_context
+    from avo_xai.models.protocol import state_to
+
+    settings = settings or AttributionSettings()
+    if frames.start < 1:
+        raise AvoXaiError("frame 0 has no previous frame; start the range at 1")
+    if max_objects is not None and max_objects < 1:
+        raise AvoXaiError(f"--max-objects {max_objects}: give at least 1")
+    chosen = list(frames)
+    visible = {}
+    for t in tqdm(chosen, desc="objects", unit="pair", disable=not progress, leave=False):
+        visible[t] = source.objects(t)[:max_objects]
+    empty = [t for t in chosen if not visible[t]]
+    edited = {}
+    for t in tqdm(chosen, desc="objects removed", unit="pair", disable=not progress, leave=False):
+        for obj in visible[t]:
+            edited[(t, obj.object_id)] = source.without(obj)
+    present = {}
+    if classes:
+        for t in tqdm(chosen, desc="classes removed", unit="pair", disable=not progress, leave=False):
+            names = sorted({o.object_class for o in visible[t]})
+            present[t] = {n: source.without_class(t, n) for n in names}
+    effect_rows, object_rows, class_rows, motion_rows, seconds, maps = [], [], [], [], {}, {}
+    sizes = {tuple(ckpt.input_size) for _, ckpt in models.values()}
+    stacks = {size: FrameStack.load(source.sequence, range(frames.stop), size, progress) for size in sizes}
+    for name, (model, ckpt) in models.items():
+        t0 = time.perf_counter()
+        size = tuple(ckpt.input_size)
+        stack = stacks[size]
+        model.eval()
+        ctx = run_context(model, stack)
+        stateful = model.context.kind != "none"
+        judge = SequenceExplainer(model, ckpt, settings, name=name)  # the target, as every method explains it
+        device = judge.device
+        T_star = None
+        if settings.target_name == "loss":
+            if not source.sequence.has_ground_truth:
+                raise AvoXaiError("--target loss needs the poses of the sequence; give poses/NN.txt or another target")
+            rel = source.sequence.relative_poses()
+            T_star = {t: torch.as_tensor(rel[t - 1], dtype=torch.float32)[None].to(device) for t in chosen}
+        xi_pairs = []
+        with torch.no_grad():
+            for t in chosen:
+                t_star = None if T_star is None else T_star[t]
+                state = ctx.state_before(t) if stateful else None
+                state = None if state is None else state_to(state, device)
+                reference = ctx.reference_before(t)
+                reference = None if reference is None else reference.to(device)
+                # the original pair goes the same way as the edited ones (same buffers, same kernels), so
+                # that an object the model does not read has an effect of exactly zero
+                prev, cur = _pair_tensor(source.sequence.load_rgb(t - 1), source.sequence.load_rgb(t), size, device)
+                f_orig = float(judge.explained_function(prev, cur, state, t_star, reference))
+                xi_orig = _xi(model, prev, cur, state, reference)
+                for obj in visible[t]:
+                    prev, cur = _pair_tensor(*edited[(t, obj.object_id)], size, device)
+                    f_edit = float(judge.explained_function(prev, cur, state, t_star, reference))
+                    xi_pairs.append((t, xi_orig, _xi(model, prev, cur, state, reference), obj.area))
+                    x0, x1, y0, y1 = obj.bounds()
+                    effect_rows.append({"model": name, "frame": t, "object_id": obj.object_id,
+                                        "object_class": obj.object_class, "object_area": obj.area,
+                                        "x_min": x0, "x_max": x1, "y_min": y0, "y_max": y1,
+                                        "target": settings.target_name, "orig_target": f_orig,
+                                        "edited_target": f_edit, "effect": f_edit - f_orig})
+                for cls, pair in present.get(t, {}).items():
+                    prev, cur = _pair_tensor(*pair, size, device)
+                    f_edit = float(judge.explained_function(prev, cur, state, t_star, reference))
+                    class_rows.append({"model": name, "frame": t, "object_class": cls, "effect": f_edit - f_orig})
+        motion_rows.append(_motion_rows(name, xi_pairs, source.sequence))
+        for method in methods:
+            engine = SequenceExplainer(model, ckpt, settings, name=name, method=method)
+            result = engine.explain(stack, frames, context=ctx, T_star=None if T_star is None else
+                                    {t: v.cpu() for t, v in T_star.items()}, cache=cache, progress=progress,
+                                    data_label=data_label)
+            maps[(name, method)] = result
+            for fa in result.frames:
+                for obj in visible[fa.frame]:
+                    mass_abs, mass_signed = object_masses(fa.prev, fa.cur, _cover(obj.prev, size), _cover(obj.cur, size))
+                    object_rows.append({"model": name, "method": method, "frame": fa.frame, "object_id": obj.object_id,
+                                        "mass_abs": mass_abs, "mass_signed": mass_signed})
+                if classes:
+                    for cls in present.get(fa.frame, {}):
+                        m_abs, m_signed = object_masses(fa.prev, fa.cur, _cover(source.class_mask(fa.frame - 1, cls), size),
+                                                        _cover(source.class_mask(fa.frame, cls), size))
+                        class_rows.append({"model": name, "method": method, "frame": fa.frame, "object_class": cls,
+                                           "mass_abs": m_abs, "mass_signed": m_signed})
+        seconds[name] = time.perf_counter() - t0
+    effects = pd.DataFrame(effect_rows, columns=["model", "frame", "object_id", "object_class", "object_area", "x_min",
+                                                 "x_max", "y_min", "y_max", "target", "orig_target", "edited_target",
+                                                 "effect"])
+    if len(effects):  # the estimate's change in words, as effects.csv of every edit has it
+        motion = pd.concat(motion_rows, ignore_index=True).drop(columns=["model", "frame"])
+        effects = pd.concat([effects.reset_index(drop=True), motion.reset_index(drop=True)], axis=1)
+    objects = _objects_table(effects, pd.DataFrame(object_rows, columns=["model", "method", "frame", "object_id",
+                                                                        "mass_abs", "mass_signed"]))
+    cls_table = _classes_table(pd.DataFrame(class_rows))
+    if len(objects):
+        agreement, differences = agreement_scores(objects, seed=seed)
+    else:
+        from avo_xai.analyses.agreement import AGREEMENT_COLUMNS, DIFFERENCE_COLUMNS
+
+        agreement, differences = pd.DataFrame(columns=AGREEMENT_COLUMNS), pd.DataFrame(columns=DIFFERENCE_COLUMNS)
+    timeline = class_timeline(cls_table) if len(cls_table) and "method" in cls_table else pd.DataFrame()
+    return ObjectRun(effects=effects, objects=objects, classes=cls_table, agreement=agreement, differences=differences,
+                     timeline=timeline, method=source.method, exact=source.exact, frames_without_objects=empty,
+                     seconds=seconds, max_objects=max_objects, visible=visible, maps=maps)
+
+
+def _objects_table(effects: pd.DataFrame, masses: pd.DataFrame) -> pd.DataFrame:
+    if not len(masses):
+        return pd.DataFrame(columns=OBJECT_COLUMNS)
+    merged = masses.merge(effects.rename(columns={"object_area": "area"}), on=["model", "frame", "object_id"])
+    return merged[list(OBJECT_COLUMNS)]
+
+
+def _classes_table(rows: pd.DataFrame) -> pd.DataFrame:
+    """One row per model, method, frame and class: the mass and the class removal's effect."""
+    columns = ["model", "method", "frame", "object_class", "mass_abs", "mass_signed", "effect"]
+    if not len(rows) or "method" not in rows:
+        return pd.DataFrame(columns=columns)
+    effects = rows[rows.method.isna()][["model", "frame", "object_class", "effect"]]
+    masses = rows[rows.method.notna()].drop(columns=["effect"])
+    return masses.merge(effects, on=["model", "frame", "object_class"])[columns]
+
+
+# -- the result folder --------------------------------------------------------------------------------
+def write_object_tables(w, run: ObjectRun) -> None:
+    """objects.csv, agreement.csv, agreement_differences.csv, classes.csv and class_timeline.csv
+    into a counterfactual result folder (``w``: its :class:`~avo_xai.report.writer.ResultWriter`)."""
+    if len(run.objects):
+        w.table("objects.csv", run.objects)
+        w.table("agreement.csv", run.agreement)
+        if len(run.differences):
+            w.table("agreement_differences.csv", run.differences)
+    if len(run.classes):
+        w.table("classes.csv", run.classes)
+    if len(run.timeline):
+        w.table("class_timeline.csv", run.timeline)
+
+
+def object_figures(folder) -> list[tuple[str, object]]:
+    from avo_xai.viz.agreement_plot import agreement_forest, class_timeline_plot, mass_effect_scatter
+
+    agreement = folder.csv("agreement.csv", required=False)
+    if agreement is None or not len(agreement):
+        return []
+    diffs = folder.csv("agreement_differences.csv", required=False)
+    out = [("agreement_forest", agreement_forest(agreement, diffs if diffs is not None else pd.DataFrame(
+               columns=["model", "method_a", "method_b", "difference", "low", "high"]))),
+           ("mass_effect_scatter", mass_effect_scatter(folder.csv("objects.csv")))]
+    timeline = folder.csv("class_timeline.csv", required=False)
+    if timeline is not None and len(timeline):
+        out.append(("class_timeline", class_timeline_plot(timeline)))
+    return out
+
+
+def object_sections(folder, exact: bool) -> list:
+    """The report's sections on each object alone: the methods ranked per model with their
+    intervals, mass against effect, and the salient class beside the causal one."""
+    from avo_xai.analyses.agreement import ranking
+    from avo_xai.report.html import Figure, Section, table
+
+    agreement = folder.csv("agreement.csv", required=False)
+    if agreement is None or not len(agreement):
+        return []
+    notes = [] if exact else ["approximate: inpainted (the objects are connected components of the vehicle and "
+                              "person classes of the masks, filled from the pixels around them)"]
+    flagged = agreement[agreement.flagged.astype(str).str.lower() == "true"]
+    notes += [f"{r.model}, {r.method}: the interval of spearman holds 0, so its maps do not rank the objects by "
+              "what they do" for r in flagged.itertuples()]
+    text = [("Each object of each pair (every class but buildings) is removed alone and the pair run again with the "
+             "recurrent state of the original sequence; its effect is the change of the explained target. A method "
+             "agrees with the interventions when its mass on an object (the map summed over the object's pixels in "
+             "both frames) predicts that effect: spearman ranks |mass| against |effect| over all objects (95 % "
+             "block-bootstrap interval over frames), top_share is the share of frames whose top-mass object is the "
+             "top-effect one (chance_share: picking one at random), sign_agreement the share of objects whose "
+             "signed mass predicts the effect's sign (a positive mass, taken away, lowers the target).")]
+    figures = [Figure(folder.png_uri(folder / f"{name}.png"), caption) for name, caption in (
+        ("agreement_forest", "spearman per model and method, best first, and the paired differences"),
+        ("mass_effect_scatter", "each object's |mass| against the |effect| of removing it"),
+        ("class_timeline", "per frame: the class with the most mass (salient) and the one whose removal moves "
+                           "the target most (causal)")) if (folder / f"{name}.png").is_file()]
+    tables = [table(ranking(agreement), "methods per model, best agreement first", index=False)]
+    diffs = folder.csv("agreement_differences.csv", required=False)
+    if diffs is not None and len(diffs):
+        tables.append(table(diffs, "paired differences of spearman between methods (same frame resamples)",
+                            index=False))
+    timeline = folder.csv("class_timeline.csv", required=False)
+    if timeline is not None and len(timeline):
+        agree = timeline.groupby(["model", "method"], sort=False)["agree"].mean().reset_index(name="share_agree")
+        tables.append(table(agree, "share of frames whose salient class is the causal one", index=False))
+    return [Section("Do the maps point at what the estimate depends on?", notes=notes, text=text, tables=tables,
+                    figures=figures)]
+
+
+def per_frame_effects(effects: pd.DataFrame) -> pd.DataFrame:
+    """One row per model and frame, the mean over the frame's objects: what removing one object
+    of the pair does on average (the counterfactual summary's rows are frames)."""
+    from avo_xai.analyses.counterfactual import EFFECT_COLUMNS, NO_PIXEL_FLAG
+
+    if not len(effects):
+        return effects
+    numeric = [c for c in EFFECT_COLUMNS if c in effects]
+    out = effects.groupby(["model", "frame"], sort=False)[numeric].mean().reset_index()
+    out.insert(2, "edit", EACH_OBJECT_EDIT)
+    out.insert(3, "context", "original")
+    out[NO_PIXEL_FLAG] = False
+    return out
+
+
+def _panel(sequence, t: int, objects: list[VisibleObject], maps: dict) -> np.ndarray:
+    """Frame t with each object boxed and numbered, and each model's map of the first method."""
+    from avo_xai.viz.overlay import red_overlay, side_by_side
+
+    frame = sequence.load_rgb(t).copy()
+    for obj in objects:
+        x0, x1, y0, y1 = obj.bounds()
+        cv2.rectangle(frame, (x0, y0), (x1, y1), (255, 0, 255), 1)
+        cv2.putText(frame, str(obj.object_id), (x0, max(8, y0 - 2)), cv2.FONT_HERSHEY_SIMPLEX, 0.3, (255, 255, 0), 1,
+                    cv2.LINE_AA)
+    tiles = [(f"frame {t}: the objects removed one at a time", frame)]
+    for (model, method), fa in maps.items():
+        saliency = cv2.resize(np.abs(fa.cur).sum(0).astype(np.float32), (frame.shape[1], frame.shape[0]),
+                              interpolation=cv2.INTER_NEAREST)
+        clip = float(np.percentile(saliency, 99.0)) or 1.0
+        tiles.append((f"{model}, {method} (frame t)", red_overlay(sequence.load_rgb(t), saliency, clip)))
+    return side_by_side(tiles)
+
+
+def write_object_counterfactual(run: ObjectRun, out, source, sequence, frames: range, checkpoints: dict,
+                                settings=None, seed: int = 0, data_label: str = "") -> Path:
+    """The counterfactual result folder of ``remove-each-object``: effects.csv (one row per model,
+    frame and object), effect_summary.csv over frames, the scores and tables of
+    :func:`write_object_tables`, a panel a frame for the viewer, the manifest and report.html."""
+    from avo_xai.analyses.counterfactual import KIND, effect_differences, effect_summary
+    from avo_xai.viz.overlay import write_png
+
+    per_frame = per_frame_effects(run.effects)
+    params = {"seq": sequence.seq, "frames": f"{frames.start}:{frames.stop}", "edit": EACH_OBJECT_EDIT,
+              "edits": [EACH_OBJECT_EDIT], "context": "original", "camera": sequence.camera, "seed": seed,
+              "maps": bool(len(run.objects)), "methods": sorted(set(run.objects.method)) if len(run.objects) else [],
+              "max_objects": run.max_objects, **(settings.to_dict() if settings is not None else {})}
+    from avo_xai.report.writer import ResultWriter
+
+    with ResultWriter(KIND, out, params, checkpoints=checkpoints,
+                      subtitle=f"{', '.join(checkpoints)} on {data_label or source.label}",
+                      data={"source": source.label, "root": str(source.root),
+                            "native_size": list(sequence.image_size)}) as w:
+        w.table("effects.csv", run.effects)
+        w.table("effect_summary.csv", effect_summary(per_frame, seed=seed) if len(per_frame) else
+                pd.DataFrame(columns=["edit", "model", "statistic", "estimate", "ci_low", "ci_high"]))
+        diffs = effect_differences(per_frame, seed=seed) if len(per_frame) else pd.DataFrame()
+        if len(diffs):
+            w.table("effect_differences.csv", diffs)
+        write_object_tables(w, run)
+        first = {}
+        for (model, method), result in run.maps.items():
+            first.setdefault(model, (method, result))
+        for t in tqdm(frames, desc="panels", unit="frame", leave=False):
+            shown = {(m, meth): res.frame(t) for m, (meth, res) in first.items()}
+            write_png(w.path(f"panels/{t:06d}.png"), _panel(sequence, t, run.visible.get(t, []), shown))
+        w.json("frames.json", {"frames": list(frames), "models": list(checkpoints), "default_map": "pair",
+                               "maps": {"pair": "panels/{frame:06d}.png"}})
+        w.extra(models=list(checkpoints), interventions=[{"name": EACH_OBJECT_EDIT, "method": run.method,
+                                                          "exact": bool(run.exact)}],
+                frames_without_objects=run.frames_without_objects,
+                timings={n: round(v, 2) for n, v in run.seconds.items()})
+    return Path(out)
+
+
+def object_viewer_rows(folder) -> tuple[list[str], dict[str, list[list[str]]]]:
+    """The frame viewer's rows: each object of the chosen frame, its effect and each method's mass."""
+    effects = folder.csv("effects.csv")
+    objects = folder.csv("objects.csv", required=False)
+    methods = sorted(set(objects.method)) if objects is not None and len(objects) else []
+    masses = ({} if not methods else
+              objects.pivot_table(index=["model", "frame", "object_id"], columns="method", values="mass_abs").to_dict("index"))
+    columns = ["model", "object_id", "object_class", "object_area", "effect", *[f"|mass| {m}" for m in methods]]
+    rows: dict[str, list[list[str]]] = {}
+    for r in effects.sort_values(["frame", "model", "object_area"], ascending=[True, True, False]).itertuples():
+        m = masses.get((r.model, r.frame, r.object_id), {})
+        rows.setdefault(str(int(r.frame)), []).append(
+            [str(r.model), str(int(r.object_id)), str(r.object_class), f"{r.object_area:.4f}", f"{r.effect:+.4g}",
+             *[f"{m[k]:.4g}" if k in m and m[k] == m[k] else "n/a" for k in methods]])
+    return columns, rows
