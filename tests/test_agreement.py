@@ -154,3 +154,16 @@ def test_the_top_object_share_and_chance():
     scores, _ = agreement_scores(pd.DataFrame(rows))
     r = scores.iloc[0]
     assert r.top_share == 1.0 and r.chance_share == 0.25 and r.sign_agreement == 1.0 and r.n_objects == 80
+
+
+def test_rendering_only_the_removed_pixels_equals_the_whole_frame(world):
+    """The fast removal (only the removed objects' rays cast again) is the full render, bit for bit."""
+    from avo_xai.data.synthetic.edits import SceneEdit, generated_world
+
+    w = generated_world(KittiOdometry(world).sequence("00").seq_dir)
+    frame = w.render(7)
+    ids = [int(i) for i in np.unique(frame.object_id) if i > 0][:5]
+    for edit in [SceneEdit("remove-object", objects=(i,)) for i in ids] + [SceneEdit("remove-class", ("car",))]:
+        pixels = np.isin(frame.object_id, edit.affected(w, 7))
+        assert pixels.any()
+        assert np.array_equal(edit.render_over(w, 7, frame.rgb, pixels), edit.render(w, 7).rgb)

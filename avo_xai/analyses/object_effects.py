@@ -161,8 +161,13 @@ class RenderedObjects:
 
     def _render(self, frame: int, edit) -> np.ndarray:
         shape = (*self.sequence.image_size, 3)
-        self.original(frame)  # the world is checked against the disk before any edit of the frame
-        return self.renders.get(frame, edit.name, shape, lambda: edit.render(self.world, frame).rgb)
+        original = self.original(frame)  # the world is checked against the disk before any edit of the frame
+
+        def make() -> np.ndarray:  # only the removed objects' rays are cast again
+            pixels = np.isin(original.object_id, edit.affected(self.world, frame))
+            return edit.render_over(self.world, frame, original.rgb, pixels)
+
+        return self.renders.get(frame, edit.name, shape, make)
 
 
 class InpaintedObjects:

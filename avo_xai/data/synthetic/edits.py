@@ -24,7 +24,7 @@ import numpy as np
 from avo_xai.data.labels import CITYSCAPES_LABELS
 from avo_xai.data.synthetic import scene as S
 from avo_xai.data.synthetic.raycast import cast
-from avo_xai.data.synthetic.render import RenderedFrame, shade_frame
+from avo_xai.data.synthetic.render import RenderedFrame, shade_frame, shade_pixels
 from avo_xai.data.synthetic.scene import Boxes
 from avo_xai.data.synthetic.sequence import FAR, SequenceSpec, SyntheticSequence
 from avo_xai.data.synthetic.traffic import agent_boxes
@@ -91,6 +91,25 @@ class SceneEdit:
         else:
             hit = boxes.moving
         return np.unique(boxes.obj[hit])
+
+    def render_over(self, world: SyntheticSequence, frame: int, original: np.ndarray,
+                    pixels: np.ndarray) -> np.ndarray:
+        """Frame ``frame`` as the edit leaves it, where only ``pixels`` (an (H, W) bool mask: the
+        removed objects' pixels, for a removal) can differ from ``original`` (its RGB): those rays
+        alone are cast and shaded, the rest copied. A removal reveals what was behind the objects
+        and changes nothing else (no shadows, no reflections), so this equals :meth:`render`."""
+        out = original.copy()
+        flat = np.flatnonzero(pixels)
+        if not len(flat):
+            return out
+        boxes = self.boxes(world, frame)
+        cam_to_map = world.ego.cam_to_map[frame]
+        only = np.zeros(pixels.size, bool)
+        only[flat] = True
+        hits = cast(cam_to_map, world.camera, world._rays, boxes, FAR, only=only)
+        out.reshape(-1, 3)[flat] = shade_pixels(world.shader, hits, boxes, cam_to_map, world._rays,
+                                                float(world.exposure[frame]), flat)
+        return out
 
     def render(self, world: SyntheticSequence, frame: int) -> RenderedFrame:
         """Frame ``frame`` of ``world`` as the edit leaves it (the renderer of the world itself)."""

@@ -98,8 +98,10 @@ def screen_rects(boxes: Boxes, cam_to_map: np.ndarray, cam: PinholeCamera, far: 
 
 
 def cast(cam_to_map: np.ndarray, cam: PinholeCamera, rays_cam: np.ndarray, boxes: Boxes,
-         far: float) -> Hits:
-    """Nearest hit of every pixel ray against the ground plane Y = 0 and the boxes."""
+         far: float, only: np.ndarray | None = None) -> Hits:
+    """Nearest hit of every pixel ray against the ground plane Y = 0 and the boxes; with
+    ``only`` (a bool per ray) the boxes are tested against those rays alone (the hits of the
+    others are then the ground's or the sky's, not to be used)."""
     R, o = cam_to_map[:3, :3], cam_to_map[:3, 3]
     d = rays_cam @ R.T  # (N, 3) map frame, camera depth = t
     n = len(d)
@@ -124,6 +126,9 @@ def cast(cam_to_map: np.ndarray, cam: PinholeCamera, rays_cam: np.ndarray, boxes
             k = np.arange(counts.sum()) - start
             wb = np.repeat(w, counts)
             ray = (np.repeat(v0[ids], counts) + k // wb) * cam.width + np.repeat(u0[ids], counts) + k % wb
+            if only is not None:
+                keep = only[ray]
+                ray, pair_box = ray[keep], pair_box[keep]
             t_near, axis, positive, ok = _slab_test(o, d, boxes, ray, pair_box)
             ray, pair_box, t_near, axis, positive = ray[ok], pair_box[ok], t_near[ok], axis[ok], positive[ok]
             ok = (t_near > NEAR) & (t_near < far)

@@ -265,6 +265,24 @@ def shade_frame(shader: Shader, hits: Hits, boxes: Boxes, cam_to_map: np.ndarray
                 rays_cam: np.ndarray, exposure: float) -> RenderedFrame:
     """Assemble the outputs of one frame from its hits."""
     cam = shader.cam
+    img, label, dyn, obj, depth, points = shade_rays(shader, hits, boxes, cam_to_map, rays_cam, exposure)
+    h, w = cam.height, cam.width
+    return RenderedFrame(rgb=img.reshape(h, w, 3), semantic=label.reshape(h, w), dynamic=dyn.reshape(h, w),
+                         depth=depth.reshape(h, w), object_id=obj.reshape(h, w), points=points.reshape(h, w, 3))
+
+
+def shade_pixels(shader: Shader, hits: Hits, boxes: Boxes, cam_to_map: np.ndarray, rays_cam: np.ndarray,
+                 exposure: float, pixels: np.ndarray) -> np.ndarray:
+    """The RGB (K, 3) uint8 of the rays ``pixels`` (flat indices) alone: every ray is shaded on
+    its own, so these are the values a whole frame would give them."""
+    sub = Hits(t=hits.t[pixels], kind=hits.kind[pixels], box=hits.box[pixels], face=hits.face[pixels])
+    return shade_rays(shader, sub, boxes, cam_to_map, rays_cam[pixels], exposure)[0]
+
+
+def shade_rays(shader: Shader, hits: Hits, boxes: Boxes, cam_to_map: np.ndarray, rays_cam: np.ndarray,
+               exposure: float):
+    """Per ray: RGB uint8 (N, 3), label, moving mask, object id, depth and hit point."""
+    cam = shader.cam
     R, o = cam_to_map[:3, :3], cam_to_map[:3, 3]
     d = rays_cam @ R.T
     n = len(d)
@@ -301,9 +319,7 @@ def shade_frame(shader: Shader, hits: Hits, boxes: Boxes, cam_to_map: np.ndarray
     sky = ~hit
     if sky.any():
         rgb[sky] = shader.sky(d[sky])
-    img = np.clip(rgb * (exposure * 255.0), 0, 255).astype(np.uint8).reshape(cam.height, cam.width, 3)
-    depth = np.where(hit, hits.t, np.inf).astype(np.float32).reshape(cam.height, cam.width)
-    points = np.where(hit[:, None], p, np.nan).reshape(cam.height, cam.width, 3)
-    return RenderedFrame(rgb=img, semantic=label.reshape(cam.height, cam.width),
-                         dynamic=dyn.reshape(cam.height, cam.width), depth=depth,
-                         object_id=obj.reshape(cam.height, cam.width), points=points)
+    img = np.clip(rgb * (exposure * 255.0), 0, 255).astype(np.uint8)
+    depth = np.where(hit, hits.t, np.inf).astype(np.float32)
+    points = np.where(hit[:, None], p, np.nan)
+    return img, label, dyn, obj, depth, points
