@@ -10,7 +10,10 @@
 #   train      avo-xai train of the paper-size AVO for one short epoch with --tf32
 #   evaluate   avo-xai evaluate of the paper-size AVO at 218x720 on a rendered sequence
 #   saliency   avo-xai saliency of it, 5 frames, 50 steps: seconds a frame
-#   ig_bench   the engine against naive captum side by side (benchmarks/ig_bench.py)
+#   ig_bench   the engine against naive captum side by side (benchmarks/ig_bench.py); it fails on its
+#              agreement targets, whose ratio to naive captum it judges only above a float32 floor
+#              (at the dry run's toy size both distances are rounding, and the absolute target is
+#              what that size can show)
 #   deepvo_pytorch  DeepVO-pytorch's LSTM under cuDNN (saliency needs its backward)
 #   ray        a 1-worker Ray run with num_gpus=1 (avo-xai saliency --workers 1)
 #   trust      avo-xai trust on 3 frames

@@ -16,8 +16,10 @@ float64 IG and against the fp32 compute bound, measured side by side in one run.
   divided by the measured float32 matmul rate.
 
 Agreement target: the engine within 1.5e-3 relative L2 of the float64 IG of the same steps and
-rule, and within 1.5x naive float32 captum's own distance to it. The run prints PASS or FAIL and
-exits non-zero on FAIL. It also reports the quadrature error at --steps (against float64 at 8x
+rule, and within 1.5x naive float32 captum's own distance to it where the engine's distance is
+above 1e-4 (below it both are float32 rounding, as at the toy size of gpu_check.sh --dry-run and
+on the small models, and the ratio is not judged). The run prints PASS or FAIL and exits non-zero
+on FAIL. It also reports the quadrature error at --steps (against float64 at 8x
 the steps) and, for each integration rule captum offers, the fewest steps whose float32 result
 (captum on the engine's explained function) is within 1 % of the converged reference, with the
 engine-equivalent seconds per frame there.
@@ -51,7 +53,9 @@ KITTI_MINI = REPO / "tests" / "data" / "kitti_mini"
 RULES = ("riemann_left", "riemann_right", "riemann_middle", "riemann_trapezoid", "gausslegendre")
 ENGINE_RULE = "gausslegendre"  # SequenceExplainer always integrates with it
 AGREEMENT_MAX = 1.5e-3  # engine vs float64 IG of the same steps and rule, relative L2
-AGREEMENT_RATIO = 1.5  # ... and at most this times naive float32 captum's distance to it
+AGREEMENT_RATIO = 1.5  # ... and at most this times naive float32 captum's distance to it,
+AGREEMENT_FLOOR = 1e-4  # ... judged only where the engine's distance is above this: below it both
+# distances are float32 rounding (small networks, toy sizes), and their ratio shows nothing
 REFERENCE_FACTOR = 8  # the converged reference: float64 Gauss-Legendre at this many times --steps
 RULE_TOLERANCE = 0.01  # relative L2 to the converged reference a rule's step count must reach
 
@@ -288,8 +292,14 @@ class Agreement:
         return self.engine <= AGREEMENT_MAX
 
     @property
+    def ratio_judged(self) -> bool:
+        """Whether the distances are large enough for their ratio to say anything (above the
+        float32 floor); below it the absolute target alone is judged."""
+        return self.engine > AGREEMENT_FLOOR
+
+    @property
     def within_ratio(self) -> bool:
-        return self.engine <= AGREEMENT_RATIO * self.naive
+        return not self.ratio_judged or self.engine <= AGREEMENT_RATIO * self.naive
 
     @property
     def passed(self) -> bool:
@@ -460,8 +470,10 @@ def report_lines(r: dict) -> list[str]:
         f"{ag['naive']:.2e}, naive's layout {ag['matched']:.2e}",
         f"  engine <= {AGREEMENT_MAX:.1e}: {'PASS' if ag['within_max'] else 'FAIL'}; "
         f"engine <= {AGREEMENT_RATIO}x naive "
-        f"({AGREEMENT_RATIO * ag['naive']:.2e}): {'PASS' if ag['within_ratio'] else 'FAIL'} "
-        f"(engine / naive {ag['engine'] / ag['naive']:.2f})",
+        f"({AGREEMENT_RATIO * ag['naive']:.2e}): "
+        + (f"{'PASS' if ag['within_ratio'] else 'FAIL'}" if ag.get("ratio_judged", True) else
+           f"not judged (engine below the float32 floor {ag.get('floor', AGREEMENT_FLOOR):.0e})")
+        + f" (engine / naive {ag['engine'] / ag['naive']:.2f})",
         f"quadrature error at {r['steps']} steps against float64 at {q['reference_steps']} ({ENGINE_RULE}): "
         f"float64 {q['float64']:.2e}, engine {q['engine']:.2e}, naive {q['naive']:.2e}; float32 noise / "
         f"quadrature error {ag['engine'] / q['float64']:.2f} (engine)",
@@ -596,7 +608,8 @@ def main() -> int:
         "speedup": naive_s / engine_s, "speedup_by_repeat": [a / b for a, b in zip(times["naive"], times["engine"])],
         "fraction_of_bound": bound / engine_s, "relative_l2": rel_l2(attrs["engine"], attrs["naive"]),
         "agreement": {"engine": agreement.engine, "naive": agreement.naive, "matched": rel_l2(attrs["matched"], fp64),
-                      "max": AGREEMENT_MAX, "ratio": AGREEMENT_RATIO, "within_max": agreement.within_max,
+                      "max": AGREEMENT_MAX, "ratio": AGREEMENT_RATIO, "floor": AGREEMENT_FLOOR,
+                      "ratio_judged": agreement.ratio_judged, "within_max": agreement.within_max,
                       "within_ratio": agreement.within_ratio, "passed": agreement.passed},
         "quadrature": {"rule": ENGINE_RULE, "reference_steps": ref_steps, "check_steps": ref_steps // 2,
                        "float64": rel_l2(fp64, reference), "engine": rel_l2(attrs["engine"], reference),

@@ -120,7 +120,7 @@ def test_a_file_where_a_cache_folder_should_be_computes_without_caching(what, ki
         target.write_text("not a folder")
         for p in root.rglob("*.npz"):
             p.unlink()
-    with pytest.warns(UserWarning, match="computing without caching"):
+    with pytest.warns(UserWarning, match="new attributions and states are not stored"):
         run = _saliency(kitti_mini, tiny_checkpoints["avo"], cache)
     assert len(run.results["avo"].frames) == len(FRAMES)
 
@@ -131,7 +131,7 @@ def test_a_folder_where_an_entry_should_be_leaves_no_temporary_file(kitti_mini, 
     entry = _entry(cache, 5)
     entry.unlink()
     entry.mkdir()
-    with pytest.warns(UserWarning, match="computing without caching"):
+    with pytest.warns(UserWarning, match="new attributions and states are not stored"):
         _saliency(kitti_mini, tiny_checkpoints["avo"], cache)
     assert not list(cache.root.rglob("*.tmp*"))
 

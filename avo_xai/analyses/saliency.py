@@ -308,7 +308,7 @@ def report_sections(folder: ResultFolder, layout: Layout) -> list[Section]:
                   else [])
     return [
         Section(f"Saliency: sequence {p['seq']}, frames {p['frames']}", text=[
-            f"{what} of {p['target']} with the {p['baseline']} baseline, {p['steps']} steps. {colour} upsampled "
+            f"{what} of {p['target']} with the {p['baseline']} baseline, {_steps_text(p)}. {colour} upsampled "
             f"to the native frame size; one colour scale (the {p['clip_percentile']:g}th percentile, "
             f"{p['clip_value']:.3g}) is shared by every frame and model."], figures=figs, links=anim_links,
             banners=banners),
@@ -327,6 +327,19 @@ def report_sections(folder: ResultFolder, layout: Layout) -> list[Section]:
         Section("Timings", tables=[table(timings, index=False)]),
         folder.provenance(),
     ]
+
+
+def _steps_text(p: dict) -> str:
+    """How IG was integrated: the steps, or what --tolerance asked for, called the estimate it is."""
+    tol = p.get("tolerance")
+    if tol is None:
+        return f"{p['steps']} steps"
+    nested = p.get("rule", "auto") in ("auto", "nested")
+    safety = p.get("tolerance_safety", 1.0) or 1.0
+    return (f"integrated by the {'nested midpoint rule' if nested else 'Gauss-Legendre rule, steps doubled,'} until "
+            f"the estimated relative error of the maps{f' times {safety:g}' if safety != 1 else ''} was at most "
+            f"{tol:g} (--tolerance; an estimate, not a bound) or --max-steps {p.get('max_steps')} was reached; each "
+            "frame's points are in completeness.csv")
 
 
 KIND = register_kind(ResultKind(

@@ -23,7 +23,7 @@ from avo_xai.attribution.result import FrameAttribution
 
 # 2: the engine integrates after the first convolution (float32 rounding differs)
 # 3: content-addressed (running hash of the frames instead of the sequence path and frame count)
-# 4: methods other than IG; --tolerance also bounds the quadrature error
+# 4: methods other than IG; --tolerance also holds the estimated quadrature error
 # 5: the target covariance in the key; users' models keyed by what they compute
 CACHE_VERSION = 5
 
@@ -75,6 +75,9 @@ class AttributionCache:
             "v": CACHE_VERSION, "sha": engine.ckpt.sha256, "size": list(stack.size), "target": s.target_name,
             "baseline": s.baseline_name, "steps": s.steps, "tolerance": s.tolerance, "max_steps": s.max_steps,
             "seed": s.seed, "method": getattr(engine, "method_params", {"name": "ig"}),
+            # the factor changes where a tolerance stops (the default's keys predate it)
+            **({"tolerance_safety": s.tolerance_safety}
+               if s.tolerance is not None and getattr(s, "tolerance_safety", 1.0) != 1.0 else {}),
             # the loss target reads it, and a model's card may take it from a file of its own
             "target_cov": _array_hash(getattr(engine.ckpt, "target_cov", None)),
         }
@@ -135,8 +138,14 @@ class AttributionCache:
         except OSError as err:
             with contextlib.suppress(OSError):
                 tmp.unlink()
-            self.disable(f"cannot write the attribution cache at {self.root} ({err.strerror or type(err).__name__}: "
-                         f"{err.filename or p}); computing without caching")
+            self.write_failed(err, p)
+
+    def write_failed(self, err: OSError, path: Path) -> None:
+        """Stop writing after ``err`` (at ``path``), saying what is skipped: new entries are not
+        stored, and the entries already there are still read."""
+        self.disable(f"cannot write the attribution cache at {self.root} ({err.strerror or type(err).__name__}: "
+                     f"{err.filename or path}); new attributions and states are not stored for the rest of this "
+                     "run (what the cache already holds is still read)")
 
     def disable(self, why: str) -> None:
         if not self.disabled:

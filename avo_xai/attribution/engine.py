@@ -58,24 +58,40 @@ from avo_xai.inference.recurrent import RecurrentContext, run_context
 from avo_xai.models.capabilities import frozen_step
 from avo_xai.models.protocol import VOModel, device_of, state_to
 
+#: the ``tolerance_safety`` that made the estimate a bound in every case measured from the black
+#: baseline on random small ReLU networks (benchmarks/tolerance_safety.py and its results); from a
+#: baseline close to the frames no factor was
+TOLERANCE_SAFETY_BOUND = 4.0
+
 
 @dataclass(frozen=True)
 class AttributionSettings:
-    """What an attribution explains and how (every method; ``steps``, ``tolerance`` and
-    ``max_steps`` are IG's). ``target``: a name (:data:`~avo_xai.attribution.targets.TARGETS`)
-    or a callable ``(xi (B, 6), T_star) -> (B,)``; ``baseline``: a name
-    (:data:`~avo_xai.attribution.baselines.BASELINES`, or ``frame-K``), a motion baseline
-    (:class:`~avo_xai.attribution.baselines.FrameBaseline`), a tensor like the frame or a callable
-    ``(image, seed) -> image``, images in [0, 1] as every input of an explanation. Callables are named by their ``name`` attribute in results and cache keys; one
-    without a name is never cached. ``tolerance``: the steps double until both the completeness
-    error and the quadrature error (the result against the one of half the steps) are at most
-    this, or ``max_steps`` is reached."""
+    """What an attribution explains and how (every method; ``steps``, ``tolerance``,
+    ``tolerance_safety`` and ``max_steps`` are IG's). ``target``: a name
+    (:data:`~avo_xai.attribution.targets.TARGETS`) or a callable ``(xi (B, 6), T_star) -> (B,)``;
+    ``baseline``: a name (:data:`~avo_xai.attribution.baselines.BASELINES`, or ``frame-K``), a
+    motion baseline (:class:`~avo_xai.attribution.baselines.FrameBaseline`), a tensor like the
+    frame or a callable ``(image, seed) -> image``, images in [0, 1] as every input of an
+    explanation. Callables are named by their ``name`` attribute in results and cache keys; one
+    without a name is never cached.
+
+    ``tolerance`` refines IG until an *estimate* of the relative L2 error of the maps, times
+    ``tolerance_safety``, is at most this, or the next refinement would pass ``max_steps``. What
+    is estimated depends on the rule that runs (:attr:`resolved_rule`): the nested rule (the
+    default with a tolerance) goes up its levels of 4, 12, 36, ... points and estimates the
+    error of a level from its difference to the level below (``|I_k - I_(k-1)| / sqrt(10)``);
+    completeness is reported, not iterated on. Gauss-Legendre starts at ``steps`` and doubles
+    them until both the completeness error and the difference to the result of half the steps
+    are within it. An estimate is not a bound: the true error can exceed it, and
+    ``tolerance_safety`` above 1 (the estimate multiplied by it before the comparison) buys
+    margin at the price of more steps (:data:`TOLERANCE_SAFETY_BOUND` made it a bound in the
+    cases measured from the black baseline). Without a tolerance ``max_steps`` is not used."""
 
     target: str | Callable = "trans_norm"
     baseline: str | Callable | torch.Tensor = "black"
     steps: int = 50
     internal_batch: int | None = None  # None: as many steps as fit the memory budget
-    tolerance: float | None = None  # raise steps (doubling) until completeness and quadrature <= it
+    tolerance: float | None = None  # refine until the estimated error (times tolerance_safety) <= it
     max_steps: int = 400
     warn_above: float = 0.05  # completeness warning threshold
     compile: bool = False  # torch.compile of the frozen encoder (on CPUs no faster than eager
@@ -83,17 +99,23 @@ class AttributionSettings:
     seed: int = 0
     rule: str = "auto"  # gausslegendre, nested (attribution.quadrature: levels that reuse every evaluation
     # and estimate their error), or auto: nested with a tolerance, Gauss-Legendre without
+    tolerance_safety: float = 1.0  # the error estimate is multiplied by this before it is compared
 
     def __post_init__(self) -> None:
         if self.rule not in ("auto", *RULES):
             raise AvoXaiError(f"rule {self.rule!r}: give auto or one of {', '.join(RULES)}")
         if self.tolerance is not None and not (0.0 <= float(self.tolerance) <= 1.0):  # NaN fails too
             raise AvoXaiError(f"--tolerance {self.tolerance}: give a relative error between 0 and 1, e.g. 0.01")
+        if not (1.0 <= float(self.tolerance_safety) <= 1000.0):  # NaN fails too
+            raise AvoXaiError(f"--tolerance-safety {self.tolerance_safety}: give a factor of at least 1 (1: the "
+                              f"estimate as it is; {TOLERANCE_SAFETY_BOUND:g} made it a bound in the cases measured "
+                              "from the black baseline)")
         if self.steps < 2:
             raise AvoXaiError(f"--steps {self.steps}: IG needs at least 2 steps")
-        if self.max_steps < self.steps:
-            raise AvoXaiError(f"--max-steps {self.max_steps} is below --steps {self.steps}; raise --max-steps or "
-                              "lower --steps")
+        # max_steps caps the refinement of a tolerance; only Gauss-Legendre's starts at steps
+        if self.tolerance is not None and self.resolved_rule == "gausslegendre" and self.max_steps < self.steps:
+            raise AvoXaiError(f"max_steps {self.max_steps} is below steps {self.steps}, where the Gauss-Legendre "
+                              "refinement of a tolerance starts; raise max_steps or lower steps")
 
     def to_dict(self) -> dict:
         out = {k: getattr(self, k) for k in self.__dataclass_fields__}
@@ -321,10 +343,10 @@ class SequenceExplainer:
                 coarse = self._pull_back(total, rule.level_size(k), prev, cur, bp, bc, z)
         attr = self._pull_back(total, rule.level_size(level), prev, cur, bp, bc, z)
         estimate = float("nan") if coarse is None else rule.estimate(attr.double().numpy(), coarse.double().numpy())
-        # the tolerance bounds the estimated error of the maps; completeness (a sum, ill-conditioned
-        # where F(x) - F(b) is small) is reported and warned about, not iterated on
+        # the tolerance holds the estimated error of the maps (times the safety factor); completeness
+        # (a sum, ill-conditioned where F(x) - F(b) is small) is reported and warned about, not iterated on
         while s.tolerance is not None:
-            if estimate <= s.tolerance or rule.level_size(level + 1) > s.max_steps:
+            if s.tolerance_safety * estimate <= s.tolerance or rule.level_size(level + 1) > s.max_steps:
                 break
             level += 1
             a, w = rule.new_nodes(level)
@@ -375,7 +397,8 @@ class SequenceExplainer:
                 break
             if previous is not None:  # the quadrature error estimate: n against n/2 steps
                 result.quadrature_error = float((attr - previous).double().norm() / attr.double().norm().clamp_min(1e-30))
-                if (result.completeness <= s.tolerance and result.quadrature_error <= s.tolerance) or steps >= s.max_steps:
+                if ((result.completeness <= s.tolerance and s.tolerance_safety * result.quadrature_error <= s.tolerance)
+                        or steps >= s.max_steps):
                     break
             elif steps >= s.max_steps:
                 break
@@ -442,4 +465,5 @@ class SequenceExplainer:
                 yield fa
 
 
-__all__ = ["AttributionSettings", "SequenceExplainer", "completeness_warning", "memory_budget"]
+__all__ = ["TOLERANCE_SAFETY_BOUND", "AttributionSettings", "SequenceExplainer", "completeness_warning",
+           "memory_budget"]

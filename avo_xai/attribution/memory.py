@@ -219,6 +219,27 @@ class MemoryResult:
                 + self.table().to_html(index=False, float_format=lambda v: f"{v:.4g}"))
 
 
+def state_baseline(model: VOModel, kind: str, state: State, pair: torch.Tensor,
+                   name: str = "model") -> tuple[torch.Tensor, ...]:
+    """The baseline of each tensor of ``state`` (a batch of one): zeros (``"zero"``) or the
+    model's ``initial_state`` for ``pair`` (``"start"``). The memory check and the lag profile
+    both start their joint paths here, so their memory parts are of the same baseline."""
+    if kind not in STATE_BASELINES:
+        raise AvoXaiError(f"unknown state baseline {kind!r}; choose one of {', '.join(STATE_BASELINES)}")
+    tensors = state_tensors(state)
+    if kind == "zero" or not tensors:
+        return tuple(torch.zeros_like(x) for x in tensors)
+    start = model.initial_state(1, pair)
+    if start is None:  # a step from None starts from zeros (as nn.LSTM reads it)
+        return tuple(torch.zeros_like(x) for x in tensors)
+    base = state_tensors(start)
+    if len(base) != len(tensors) or any(b.shape != x.shape for b, x in zip(base, tensors)):
+        raise AvoXaiError(f"{name}: initial_state gives tensors of shapes {[tuple(b.shape) for b in base]}, "
+                          f"the context's state has {[tuple(x.shape) for x in tensors]}; make them match or "
+                          "use state_baseline='zero'")
+    return tuple(b.detach().to(x) for b, x in zip(base, tensors))
+
+
 class MemoryAttribution:
     """Integrated gradients of frame t over the pair and the recurrent state together.
 
@@ -266,18 +287,7 @@ class MemoryAttribution:
         return out[0], out[1]
 
     def _state_baseline(self, state: State, pair: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        tensors = state_tensors(state)
-        if self.state_baseline == "zero" or not tensors:
-            return tuple(torch.zeros_like(x) for x in tensors)
-        start = self.model.initial_state(1, pair)
-        if start is None:  # a step from None starts from zeros (as nn.LSTM reads it)
-            return tuple(torch.zeros_like(x) for x in tensors)
-        base = state_tensors(start)
-        if len(base) != len(tensors) or any(b.shape != x.shape for b, x in zip(base, tensors)):
-            raise AvoXaiError(f"{self.name}: initial_state gives tensors of shapes {[tuple(b.shape) for b in base]}, "
-                              f"the context's state has {[tuple(x.shape) for x in tensors]}; make them match or "
-                              "use state_baseline='zero'")
-        return tuple(b.detach().to(x) for b, x in zip(base, tensors))
+        return state_baseline(self.model, self.state_baseline, state, pair, self.name)
 
     def _batch(self, pair, state: State) -> int:
         if self._auto_batch is None:

@@ -13,6 +13,13 @@ midpoint of the middle third of it), so refining adds ``2/3`` of the new level's
 never recomputes. With an error that falls as 1/n and behaves like noise from level to level,
 the difference between two levels is sqrt(1 + 3**2) times the finer level's error, hence the
 estimate ``|I_k - I_(k-1)| / sqrt(10)``; benchmarks/ig_bench.py checks it against float64 IG.
+
+It is an estimate, not a bound (benchmarks/tolerance_safety.py measures it against exact IG of
+random ReLU networks). Every boundary of a level's cells is a boundary of the next level's, so
+a gradient jump close to one leaves the error of the levels that do not resolve it the same:
+where few units switch along the path, two levels can agree while both are off, and no factor
+on the estimate helps. Where many switch, the errors behave as assumed and a factor of a few
+(``AttributionSettings.tolerance_safety``) covers the spread.
 """
 
 from __future__ import annotations

@@ -157,9 +157,7 @@ class _StateStore:
             with contextlib.suppress(OSError):
                 tmp.unlink()
             if self.cache is not None:
-                self.cache.disable(f"cannot write the attribution cache at {self.cache.root} "
-                                   f"({err.strerror or type(err).__name__}: {err.filename or p}); computing "
-                                   "without caching")
+                self.cache.write_failed(err, p)
 
 
 def _numpy_state(state) -> tuple[np.ndarray, ...] | None:

@@ -52,7 +52,7 @@ def consistency(seg_masks, class_map, mask_encoding, resize_masks, segmenter, se
                 no_cache, method, workers, ray_address, shard_frames, out) -> None:
     """Attribution mass per category and frame, top-category timelines, stability summary."""
     from avo_xai._device import resolve_device
-    from avo_xai.attribution.engine import AttributionSettings
+    from avo_xai.cli._options import ig_settings
     from avo_xai.cli._analysis import load_models
     from avo_xai.cli._output import check_result_out
     from avo_xai.errors import AvoXaiError
@@ -68,7 +68,7 @@ def consistency(seg_masks, class_map, mask_encoding, resize_masks, segmenter, se
         if missing:
             raise AvoXaiError(f"--seq {seq} names several sequences, so --seg-masks {seg_masks} must hold one folder "
                               f"per sequence; {Path(seg_masks) / missing[0]} is missing")
-    settings = AttributionSettings(target=target, baseline=baseline, steps=steps, tolerance=tolerance, max_steps=max_steps)
+    settings = ig_settings(target=target, baseline=baseline, steps=steps, tolerance=tolerance, max_steps=max_steps)
     source = resolve_data(kitti_root, seqs)
     runner = open_runner(workers, ray_address, dev)
     try:

@@ -22,22 +22,31 @@ from avo_xai.cli._common import (
 
 
 def tolerance_sentence(comp, settings) -> str:
-    """What --tolerance achieved on a run's frames: the estimated error of the maps bounded, or
-    where --max-steps stopped the nested rule's refinement first."""
-    tol = settings.tolerance
+    """What --tolerance achieved on a run's frames, naming the rule that ran: the estimated error
+    of the maps (times --tolerance-safety) within it, or where --max-steps stopped the refinement
+    first. The estimate is called one: it is not a bound."""
+    tol, safety = settings.tolerance, getattr(settings, "tolerance_safety", 1.0)
+    nested = settings.resolved_rule == "nested"
+    rule = "nested midpoint rule" if nested else "Gauss-Legendre, steps doubled"
     q = comp["quadrature_error"]
-    met = q <= tol  # an error that was not estimated (NaN) is not a bound
+    met = safety * q <= tol  # an error that was not estimated (NaN) is not within it
+    if not nested:  # Gauss-Legendre's doubling also waits for completeness
+        met &= comp["completeness"] <= tol
     worst = q.max() if q.notna().any() else float("nan")
     evals = f", {comp['gradient_evaluations'].mean():.1f} gradient evaluations a frame"
+    times = f" x {safety:g} (--tolerance-safety)" if safety != 1.0 else ""
     if met.all():
-        return (f"--tolerance {tol:g} bounded the estimated error of the maps on every frame (nested midpoint "
-                f"rule; worst {worst:.2g}{evals})")
+        what = "estimated error of the maps" + (" (completeness too)" if not nested else "")
+        return (f"--tolerance {tol:g}: the {what}{times} was within it on every frame ({rule}; worst estimate "
+                f"{worst:.2g}{evals}); an estimate, not a bound"
+                + ("" if safety != 1.0 else " (--tolerance-safety F adds margin)"))
     unestimated = int(q.isna().sum())
     why = (f"; the error could not be estimated on {unestimated} (--max-steps {settings.max_steps} leaves no room for "
-           "a second level of the nested rule, 12 points)" if unestimated else "")
+           "a second level of the nested rule, 12 points)" if unestimated and nested else "")
     return (f"warning: --tolerance {tol:g} was NOT reached on {int((~met).sum())} of {len(comp)} frames: --max-steps "
-            f"{settings.max_steps} stopped the refinement first (worst estimated error {worst:.2g}{evals}){why}; "
-            "raise --max-steps or the tolerance")
+            f"{settings.max_steps} stopped the refinement first ({rule}; worst estimated error {worst:.2g}"
+            f"{f', {safety:g}x that compared' if safety != 1.0 else ''}{evals}){why}; raise --max-steps or the "
+            "tolerance")
 
 
 @click.command()
@@ -64,7 +73,7 @@ def saliency(seq, frame_range, models, device, kitti_root, camera, target, basel
              no_cache, method, workers, ray_address, shard_frames, with_trust, which, animation, out) -> None:
     """Which pixels of both input frames drive each model's pose estimate."""
     from avo_xai._device import resolve_device
-    from avo_xai.attribution.engine import AttributionSettings
+    from avo_xai.cli._options import ig_settings
     from avo_xai.cli._analysis import load_models
     from avo_xai.cli._output import check_result_out
 
@@ -72,7 +81,7 @@ def saliency(seq, frame_range, models, device, kitti_root, camera, target, basel
     seqs = parse_seqs(seq)
     if out is not None and len(seqs) == 1:  # before anything runs (the built-in data may need rendering first)
         check_result_out(out, "saliency", kitti_root, models)
-    settings = AttributionSettings(target=target, baseline=baseline, steps=steps, tolerance=tolerance, max_steps=max_steps)
+    settings = ig_settings(target=target, baseline=baseline, steps=steps, tolerance=tolerance, max_steps=max_steps)
     source = resolve_data(kitti_root, seqs)
     runner = open_runner(workers, ray_address, dev)
     try:

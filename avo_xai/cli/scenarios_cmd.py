@@ -45,7 +45,7 @@ def scenarios(seq, frame_range, models, device, kitti_root, camera, seg_masks, c
     from avo_xai._device import resolve_device
     from avo_xai.analyses.scenarios import find_scenarios, run_scenarios, write_scenarios
     from avo_xai.attribution.cache import AttributionCache
-    from avo_xai.attribution.engine import AttributionSettings
+    from avo_xai.cli._options import ig_settings
     from avo_xai.cli._analysis import builtin_segmentation, load_models, open_sequence
     from avo_xai.cli._output import check_result_out
 
@@ -56,7 +56,7 @@ def scenarios(seq, frame_range, models, device, kitti_root, camera, seg_masks, c
     from avo_xai.cli._common import one_seq
 
     seq_id = one_seq(seq, "scenarios")
-    settings = AttributionSettings(target=target, baseline=baseline, steps=steps, tolerance=tolerance, max_steps=max_steps)
+    settings = ig_settings(target=target, baseline=baseline, steps=steps, tolerance=tolerance, max_steps=max_steps)
     source = resolve_data(kitti_root, [seq_id])
     sequence, frames = open_sequence(source, seq_id, camera, frame_range, target)
     if out is None:

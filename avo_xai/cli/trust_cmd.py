@@ -18,6 +18,25 @@ from avo_xai.cli._common import (
 from avo_xai.cli._options import ig_options
 
 
+#: what switches a check on where --checks names it: the option and its fix
+_SWITCHED_ON_BY = {"lags": "needs --lags K, the pairs back to attribute (e.g. --lags 8)",
+                   "memory": "is switched off by --no-memory; drop it",
+                   "cascading_randomisation": "is switched off by --sanity-frames 0; give 1 or more"}
+
+
+def _check_named_checks_run(ts) -> None:
+    """A check that ``--checks`` names but the other options leave off is a one-line error naming
+    the option that switches it on, never a run that exits 0 with an empty ``trust.csv``."""
+    from avo_xai.errors import AvoXaiError
+    from avo_xai.trust import registered_checks
+
+    off = [c.name for c in registered_checks() if c.name in (ts.checks or ()) and not c.enabled(ts)]
+    if off:
+        name = off[0]
+        why = _SWITCHED_ON_BY.get(name, "is switched off by the other options")
+        raise AvoXaiError(f"--checks {name}: the {name} check {why}")
+
+
 @click.command()
 @click.option("--seq", required=True, help="Sequence id, e.g. 07.")
 @click.option("--frames", "frame_range", default=None, help="START:END (END exclusive), e.g. 100:150.")
@@ -62,7 +81,7 @@ def trust(seq, frame_range, models, methods, device, kitti_root, camera, target,
     """Trust checks of each model's explanations: trust.csv, curves and report.html."""
     from avo_xai._device import resolve_device
     from avo_xai.analyses.trust import TrustSettings, run_trust, write_trust
-    from avo_xai.attribution.engine import AttributionSettings
+    from avo_xai.cli._options import ig_settings
     from avo_xai.attribution.methods import make_method
     from avo_xai.cli._analysis import builtin_segmentation, load_models, open_sequence
     from avo_xai.cli._output import check_result_out
@@ -76,8 +95,17 @@ def trust(seq, frame_range, models, methods, device, kitti_root, camera, target,
     from avo_xai.cli._common import one_seq
 
     seq_id = one_seq(seq, "trust")
-    settings = AttributionSettings(target=target, baseline=baseline, steps=steps, tolerance=tolerance, max_steps=max_steps,
-                          seed=seed)
+    settings = ig_settings(target=target, baseline=baseline, steps=steps, tolerance=tolerance, max_steps=max_steps,
+                           seed=seed)
+    ts = TrustSettings(methods=tuple(method_list), sanity=sanity_frames > 0, sanity_frames=sanity_frames,
+                       sanity_steps=sanity_steps, patch=patch, curve_steps=curve_steps,
+                       n_random=n_random, road_every=road_every, memory=not no_memory, seed=seed, lags=lags,
+                       checks=tuple(split_list(checks, "--checks")) if checks else None,
+                       onnx_curves=curve_backend == "onnxruntime")
+    from avo_xai.trust import active_checks
+
+    active_checks(ts)  # unknown check names and checks left off fail before any work
+    _check_named_checks_run(ts)
     source = resolve_data(kitti_root, [seq_id])
     sequence, frames = open_sequence(source, seq_id, camera, frame_range, target)
     if out is None:
@@ -96,14 +124,6 @@ def trust(seq, frame_range, models, methods, device, kitti_root, camera, target,
             raise AvoXaiError("--methods feature_ablation ablates segmentation classes, and this data has no "
                               "masks; drop it from --methods")
         labels = segmentation.labels
-    ts = TrustSettings(methods=tuple(method_list), sanity=sanity_frames > 0, sanity_frames=sanity_frames,
-                       sanity_steps=sanity_steps, patch=patch, curve_steps=curve_steps,
-                       n_random=n_random, road_every=road_every, memory=not no_memory, seed=seed, lags=lags,
-                       checks=tuple(split_list(checks, "--checks")) if checks else None,
-                       onnx_curves=curve_backend == "onnxruntime")
-    from avo_xai.trust import active_checks
-
-    active_checks(ts)  # unknown check names fail before any work
     from avo_xai.attribution.cache import AttributionCache
 
     cache = None if no_cache else AttributionCache()

@@ -37,6 +37,7 @@ from typing import Any, Protocol, runtime_checkable
 import cv2
 import numpy as np
 
+from avo_xai._opencv import read_image
 from avo_xai.data.labels import CITYSCAPES_LABELS, TRAIN_ID_VOID
 from avo_xai.errors import AvoXaiError, DataError
 
@@ -515,7 +516,7 @@ def _masks_intact(folder: Path, frames: list[int]) -> bool:
         name = names.get(f)
         if not isinstance(name, str) or "/" in name or "\\" in name:
             return False
-        m = cv2.imread(str(folder / name), cv2.IMREAD_UNCHANGED)
+        m = read_image(folder / name, cv2.IMREAD_UNCHANGED)
         if m is None or m.ndim != 2 or m.dtype != np.uint8:
             return False
     return True

@@ -61,6 +61,8 @@ class TrustSettings:
         d = asdict(self)
         d["methods"] = [method_name(m) for m in self.methods]
         d["checks"] = None if self.checks is None else list(self.checks)
+        # the lag profile starts its older state where the memory check does (None: no lags run)
+        d["lags_state_baseline"] = self.memory_state_baseline if self.lags else None
         return d
 
 

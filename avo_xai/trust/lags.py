@@ -4,8 +4,9 @@ For frame t the explained function runs the last K + 1 pairs of the window, (t-K
 (t-1, t), from the state before the first of them, and each pair is an input of its own (its two
 images, copied, so that a frame shared by two consecutive pairs is credited to each through the
 pair it enters by). Integrated gradients over all of them and the state jointly, from baseline
-pairs and the zero state, splits F(x) - F(all baselines) into lag 0 (the current pair), lags
-1..K (the pair (t-k-1, t-k)) and lag -1 (the older state); completeness says how exactly. For a
+pairs and the state baseline of the memory check (``TrustSettings.memory_state_baseline``: zeros,
+or the model's ``initial_state``), splits F(x) - F(all baselines) into lag 0 (the current pair),
+lags 1..K (the pair (t-k-1, t-k)) and lag -1 (the older state); completeness says how exactly. For a
 model whose context is a window (DeepVO-pytorch's) the lags stop at the window's start, whose
 state is the initial one; a model without a state has nothing but lag 0 and is left out.
 """
@@ -22,6 +23,7 @@ from captum.attr import IntegratedGradients
 from avo_xai._progress import tqdm
 from avo_xai.attribution.baselines import baseline_images
 from avo_xai.attribution.explained import ExplainedFunction, divisor_at_most, step_bytes, steps_per_batch
+from avo_xai.attribution.memory import state_baseline as state_baseline_of
 from avo_xai.attribution.targets import resolve_target
 from avo_xai.errors import NumericalError
 from avo_xai.models.protocol import state_to
@@ -45,9 +47,12 @@ def lag_window(context_spec, t: int, lags: int) -> int:
     return max(0, min(lags, t - first - 1))
 
 
-def attribute_lags(ctx: TrustContext, t: int, lags: int, steps: int, internal_batch: int | None = None):
+def attribute_lags(ctx: TrustContext, t: int, lags: int, steps: int, internal_batch: int | None = None,
+                   state_baseline: str | None = None):
     """The lag attributions of frame t: a dict lag -> attribution sum (lags 0..k and -1), F(x),
-    F(baseline), and the per-lag maps (k + 1, 6, H, W) of the pairs, current pair first."""
+    F(baseline), and the per-lag maps (k + 1, 6, H, W) of the pairs, current pair first.
+    ``state_baseline``: where the older state's path starts, ``"zero"`` or ``"start"`` (default:
+    the memory check's, ``ctx.trust.memory_state_baseline``); the reference goes to zeros."""
     model = ctx.model
     k = lag_window(model.context, t, lags)
     first = t - k  # the last frame of the window's first pair
@@ -66,10 +71,12 @@ def attribute_lags(ctx: TrustContext, t: int, lags: int, steps: int, internal_ba
         images += [prev.to(device), cur.to(device)]
         baselines += [bp.to(device), bc.to(device)]
     memory = fn.memory()
-    base_memory = tuple(torch.zeros_like(m) for m in memory)
+    pair = torch.cat([model.preprocess(images[0]), model.preprocess(images[1])], dim=1)
+    kind = state_baseline or getattr(ctx.trust, "memory_state_baseline", "zero")
+    base_state = state_baseline_of(model, kind, state, pair, ctx.name)
+    base_memory = base_state + tuple(torch.zeros_like(m) for m in memory[len(base_state):])
     f_x = fn.value(*images, *memory)
     f_b = fn.value(*baselines, *base_memory)
-    pair = torch.cat([model.preprocess(images[0]), model.preprocess(images[1])], dim=1)
     batch = divisor_at_most(steps, steps_per_batch((k + 1) * step_bytes(model, pair, state), device, internal_batch))
     attrs = IntegratedGradients(fn).attribute(tuple(images + list(memory)), baselines=tuple(baselines + list(base_memory)),
                                               n_steps=steps, method="gausslegendre", internal_batch_size=batch)
@@ -95,12 +102,12 @@ class LagCheck(TrustCheck):
     def run(self, ctx: TrustContext) -> CheckOutput:
         if ctx.model.context.kind == "none":
             return CheckOutput()
-        lags, steps = int(ctx.trust.lags), ctx.settings.steps
+        lags, steps, kind = int(ctx.trust.lags), ctx.settings.steps, ctx.trust.memory_state_baseline
         shown = set(ctx.spaced(MAP_FRAMES))
         out, maps = [], {}
         t0 = time.perf_counter()
         for t in tqdm(ctx.frames, desc=f"lags {ctx.name}", unit="frame", disable=not ctx.progress, leave=False):
-            sums, f_x, f_b, lag_maps = attribute_lags(ctx, t, lags, steps, ctx.settings.internal_batch)
+            sums, f_x, f_b, lag_maps = attribute_lags(ctx, t, lags, steps, ctx.settings.internal_batch, kind)
             out += [{"model": ctx.name, "frame": t, "lag": lag, "attribution": v, "f_input": f_x, "f_baseline": f_b}
                     for lag, v in sorted(sums.items())]
             if t in shown:
@@ -148,9 +155,11 @@ class LagCheck(TrustCheck):
         trust = folder.csv("trust.csv")
         comp = trust[(trust["check"] == self.name) & (trust["metric"] == "completeness_median")]
         notes = [f"{r['model']}: completeness median {r['value']:.3g}" for _, r in comp.iterrows()]
+        start = folder.manifest.get("parameters", {}).get("trust_lags_state_baseline", "zero")
+        state = "the model's initial state" if start == "start" else "a zero state"
         return [Section(self.title, notes=notes, text=[
             "Integrated gradients over the last pairs of the window and the state before them jointly (each pair "
-            "an input of its own), from baseline pairs and a zero state: each frame's F(x) - F(baseline) splits "
+            f"an input of its own), from baseline pairs and {state}: each frame's F(x) - F(baseline) splits "
             "into lag 0 (the current pair), lag k (the pair k steps back) and lag -1 (the state before the "
             "window). The shares are of that difference, mean over frames with their intervals."],
             tables=[table(summary, index=False)],
