@@ -212,15 +212,36 @@ def _task_pids(name: str = "ray::run_shard") -> list[int]:
     return pids
 
 
+@pytest.fixture
+def stale_ray_dir():
+    """A Ray temp folder (RAY_TMPDIR) whose ``ray/ray_current_cluster`` names a head that died:
+    what ``ray start --head`` leaves behind when its head is killed. Short, under /tmp, for
+    the length limit of the Unix sockets Ray makes in it; the machine's own /tmp/ray is not
+    touched."""
+    import shutil
+    import tempfile
+
+    root = Path(tempfile.mkdtemp(prefix="avo-ray-", dir="/tmp"))
+    (root / "ray").mkdir()
+    (root / "ray" / "ray_current_cluster").write_text("127.0.0.1:1")  # nothing listens on port 1
+    try:
+        yield root
+    finally:
+        shutil.rmtree(root, ignore_errors=True)
+
+
 @pytest.mark.slow
 @pytest.mark.xdist_group("ray")
-def test_worker_killed_mid_run_is_retried(kitti_mini, tiny_checkpoints, tmp_path):
+def test_worker_killed_mid_run_is_retried(kitti_mini, tiny_checkpoints, tmp_path, stale_ray_dir):
     """SIGKILL to a worker process running a shard: Ray reruns the task, the frames that shard
-    finished before it died come from the cache, and every frame is in the result once."""
+    finished before it died come from the cache, and every frame is in the result once. The
+    run starts its own cluster, though a dead head's ray_current_cluster file is where Ray
+    looks for one (issue 34: it failed with "check --ray-address", none given)."""
     pytest.importorskip("ray")
     cache, out = tmp_path / "cache", tmp_path / "out"
     cmd = _saliency_cmd(kitti_mini, tiny_checkpoints, out, "--workers", "2")
-    proc = subprocess.Popen(cmd, env=_cli_env(cache), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    env = dict(_cli_env(cache), RAY_TMPDIR=str(stale_ray_dir))
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     killed = None
     try:
         # a worker that is running a shard and has finished at least one of its frames
@@ -234,6 +255,7 @@ def test_worker_killed_mid_run_is_retried(kitti_mini, tiny_checkpoints, tmp_path
             proc.wait()
     assert proc.returncode == 0, stderr[-2000:]
     assert "2 Ray workers" in stdout
+    assert list((stale_ray_dir / "ray").glob("session_*"))  # Ray used the folder of the stale file
     _check_every_frame_once(out)
     assert killed not in {s["pid"] for s in _shards(out)}  # the killed attempt reported nothing
 
@@ -370,6 +392,23 @@ def test_a_python_model_runs_on_ray_workers_as_in_this_process(kitti_mini, tmp_p
     assert {s["pid"] for s in dist.shards}.isdisjoint({os.getpid()})
     for fa, fb in zip(serial.results["python:brightness_model"].frames, dist.results["python:brightness_model"].frames):
         assert fa.frame == fb.frame and _rel_l2(fa, fb) <= 1e-6
+
+
+def test_ray_address_auto_names_a_stale_address_file(stale_ray_dir, monkeypatch):
+    """``--ray-address auto`` reads the file a dead head left: a one-line error naming it, in
+    seconds, without starting Ray."""
+    pytest.importorskip("ray")
+    from avo_xai.cluster import make_runner
+    from avo_xai.errors import AvoXaiError
+
+    monkeypatch.setenv("RAY_TMPDIR", str(stale_ray_dir))
+    monkeypatch.delenv("RAY_ADDRESS", raising=False)
+    t0 = time.perf_counter()
+    with pytest.raises(AvoXaiError) as err:
+        make_runner(address="auto")
+    assert str(err.value).startswith(f"--ray-address auto: {stale_ray_dir / 'ray' / 'ray_current_cluster'} names the "
+                                     "Ray head 127.0.0.1:1, and none answers there")
+    assert time.perf_counter() - t0 < 15
 
 
 @pytest.mark.parametrize("address, words", [("127.0.0.1:1", "no Ray head answers there"),

@@ -109,7 +109,10 @@ def test_embedded_report_browses_every_frame(browser, reports):
         assert img.get_attribute("src") == third
         # this frame's rows under the panel: one per model
         assert page.locator(".fv-table tbody tr").count() == 2
-        # a frame link of a per-frame table (far below) selects its frame and brings the viewer into view
+        # a frame link of a per-frame table (far below, folded until its line is clicked) selects its
+        # frame and brings the viewer into view
+        for summary in page.locator("details.folded-table > summary").all():
+            summary.click()
         for _ in range(2):
             page.locator(f'a[href="#frame-{FRAMES[4]}"]').last.click()
             assert label.text_content().startswith(f"frame {FRAMES[4]} ")
@@ -146,18 +149,25 @@ def test_referencing_report_loads_panels_from_files_beside_it(browser, reports):
         page.close()
 
 
-def test_an_assembled_report_keeps_the_viewer_of_its_saliency_part(browser, reports, tiny_checkpoints, kitti_mini,
-                                                                   tmp_path):
+@pytest.fixture(scope="module")
+def loss_run(tiny_checkpoints, kitti_mini, tmp_path_factory) -> Path:
+    """A loss result of the saliency run's frames (the other part of an assembled report)."""
+    from avo_xai.cli.main import main
+
+    loss = tmp_path_factory.mktemp("browser-loss") / "loss"
+    models = f"{tiny_checkpoints['avo']},{tiny_checkpoints['deepvo']}"
+    assert main(["loss", "--seq", "06", "--frames", "3:8", "--kitti-root", str(kitti_mini), "--models", models,
+                 "--out", str(loss)]) == 0
+    return loss
+
+
+def test_an_assembled_report_keeps_the_viewer_of_its_saliency_part(browser, reports, loss_run, tmp_path):
     """``report --from`` (as ``make demo`` assembles the demo) browses the saliency part's frames
     like its own report does, with panels embedded or, past the budget, referenced from the
     report's own folder."""
     from avo_xai.cli.main import main
 
-    sal = reports["embedded"].parent
-    loss = tmp_path / "loss"
-    models = f"{tiny_checkpoints['avo']},{tiny_checkpoints['deepvo']}"
-    assert main(["loss", "--seq", "06", "--frames", "3:8", "--kitti-root", str(kitti_mini), "--models", models,
-                 "--out", str(loss)]) == 0
+    sal, loss = reports["embedded"].parent, loss_run
     out = tmp_path / "elsewhere" / "demo.html"
     assert main(["report", "--from", str(sal), str(loss), "--out", str(out)]) == 0
     with pytest.MonkeyPatch.context() as mp:
@@ -179,3 +189,54 @@ def test_an_assembled_report_keeps_the_viewer_of_its_saliency_part(browser, repo
             assert problems == []
         finally:
             page.close()
+
+
+def test_per_frame_tables_fold_under_their_plot_and_no_table_overflows_the_page(browser, reports, loss_run,
+                                                                                tmp_path):
+    """Issue 34: in the assembled report the per-frame tables (prediction, completeness, loss)
+    followed the viewer as long walls of numbers, and a per-model table ran past the right edge
+    at 1400 px. Each per-frame table is folded under a small plot of its columns and opens on a
+    click (its frame links then select frames); every table stays inside the page, a wide one
+    scrolling sideways in its own box."""
+    from avo_xai.cli.main import main
+
+    out = tmp_path / "demo.html"
+    assert main(["report", "--from", str(reports["embedded"].parent), str(loss_run), "--out", str(out)]) == 0
+    page = browser.new_page(viewport={"width": 1400, "height": 900})
+    problems: list[str] = []
+    page.on("pageerror", lambda e: problems.append(f"page error: {e}"))
+    try:
+        page.goto(out.as_uri())
+        page.wait_for_selector(".fv-label")
+        folded = page.locator("details.folded-table")
+        names = [folded.nth(k).locator("summary").text_content() for k in range(folded.count())]
+        assert [n.split(" rows of ")[1].split(" ")[0] for n in names] == ["prediction.csv", "completeness.csv",
+                                                                            "loss.csv"], names
+        for k in range(folded.count()):
+            box = folded.nth(k)
+            assert box.get_attribute("open") is None and not box.locator("table").is_visible()
+            # the plot above it, decoded
+            assert box.evaluate("d => { const f = d.previousElementSibling; const i = f && f.querySelector('img');"
+                                " return f.matches('figure.table-plot') && i.complete && i.naturalWidth > 0; }")
+        first = folded.first
+        first.locator("summary").click()
+        assert first.get_attribute("open") is not None and first.locator("table").is_visible()
+        assert not folded.nth(1).locator("table").is_visible()  # the others stay folded
+        first.locator(f'a[href="#frame-{FRAMES[2]}"]').first.click()  # a frame link of the opened table
+        assert page.locator(".fv-label").first.text_content().startswith(f"frame {FRAMES[2]} ")
+        first.locator("summary").click()
+        assert first.get_attribute("open") is None
+        for k in range(folded.count()):  # every table shown, for the width check
+            folded.nth(k).locator("summary").click()
+        width = page.evaluate("document.documentElement.clientWidth")
+        assert page.evaluate("document.documentElement.scrollWidth") <= width
+        boxes = page.evaluate("""() => Array.from(document.querySelectorAll('table')).map(t => {
+            const box = t.closest('.table-scroll');
+            return box ? [box.getBoundingClientRect().right, box.scrollWidth, box.clientWidth,
+                          getComputedStyle(box).overflowX] : [t.getBoundingClientRect().right, 0, 0, 'none']; })""")
+        assert all(right <= width for right, *_ in boxes), boxes
+        wide = [b for b in boxes if b[1] > b[2]]
+        assert wide and all(b[3] == "auto" for b in wide)  # the per-model tables: wider than the page, scrolled
+        assert problems == []
+    finally:
+        page.close()

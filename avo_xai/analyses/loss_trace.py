@@ -54,7 +54,8 @@ class LossTrace:
                          **{f"share_{axis}": float(g[f"loss_{axis}"].sum() / loss.sum()) if loss.sum() else 0.0
                             for axis in AXES},
                          **{f"{name}_{bound}": ci.loc[(model, name), bound]
-                            for name in FLUCTUATION for bound in ("ci_low", "ci_high")}})
+                            for name in FLUCTUATION for bound in ("ci_low", "ci_high")},
+                         "note": next((n for n in ci.loc[model, "note"] if n), "")})
         return pd.DataFrame(rows)
 
     def fluctuation_differences(self, **bootstrap) -> pd.DataFrame:
@@ -136,6 +137,8 @@ def report_figures(folder: ResultFolder) -> list[tuple[str, object]]:
 
 def report_sections(folder: ResultFolder, layout: Layout) -> list[Section]:
     """The report sections of a loss result folder, from its files alone."""
+    from avo_xai.report.frame_viewer import per_frame_table
+
     compact = layout.compact
     p = folder.parameters("seq", "frames")
     return [
@@ -146,7 +149,8 @@ def report_sections(folder: ResultFolder, layout: Layout) -> list[Section]:
             *folder.interval_text("fluctuation_differences.csv")],
             figures=folder.figure_sections(), tables=[table(folder.csv("fluctuation.csv"), "fluctuation per model",
                                                             index=False)]),
-        *([] if compact else [Section("Per-frame values", tables=[table(folder.csv("loss.csv"), index=False)])]),
+        *([] if compact else [Section("Per-frame values", tables=[per_frame_table(folder.csv("loss.csv"), "loss.csv",
+                                                                                  viewer=False)])]),
         folder.provenance(),
     ]
 

@@ -10,8 +10,10 @@ from __future__ import annotations
 import contextlib
 import os
 import socket
+import sys
 import warnings
 from collections.abc import Callable, Iterator, Sequence
+from pathlib import Path
 from typing import Protocol
 
 from avo_xai._progress import tqdm
@@ -111,12 +113,16 @@ class RayRunner:
                 if address is not None:
                     ray.init(address=address, **kwargs)
                 else:
-                    ray.init(num_cpus=workers, **kwargs)
+                    # "local": this run's own cluster, never a head that runs on this machine, or
+                    # the one a ray_current_cluster file (or RAY_ADDRESS) names after it died
+                    ray.init(address="local", num_cpus=workers, **kwargs)
             except (ConnectionError, RuntimeError, ValueError) as err:
-                where = f"the Ray cluster at {address}" if address else "a local Ray cluster"
                 first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
-                raise AvoXaiError(f"could not start or join {where} ({first}); check --ray-address "
-                                  "(ray start --head prints it)") from None
+                if address is not None:
+                    raise AvoXaiError(f"could not join the Ray cluster at {address} ({first}); check --ray-address "
+                                      "(ray start --head prints it)") from None
+                raise AvoXaiError(f"--workers {workers}: could not start a local Ray cluster ({first}); without "
+                                  "--workers the run goes on in this process") from None
             self._started = True
         resources = ray.cluster_resources()
         cluster_cpus = int(resources.get("CPU", 1))
@@ -182,9 +188,47 @@ class RayRunner:
                 "ray": self._ray.__version__}
 
 
+def ray_address_file() -> Path:
+    """Where ``ray start --head`` records its head's address, which Ray reads for ``auto`` (a head
+    that died leaves it behind)."""
+    try:
+        from ray._common.utils import get_ray_address_file
+
+        return Path(get_ray_address_file(None))
+    except (ImportError, AttributeError, TypeError):  # another Ray version: its documented default
+        tmp = os.environ.get("RAY_TMPDIR") or (os.environ.get("TMPDIR") if sys.platform.startswith("linux") else None)
+        return Path(tmp or "/tmp") / "ray" / "ray_current_cluster"
+
+
+def _check_auto() -> None:
+    """``--ray-address auto``: the head RAY_ADDRESS or Ray's address file names must answer."""
+    env = os.environ.get("RAY_ADDRESS", "").strip()
+    if env and env not in ("auto", "local"):
+        _check_address(env)
+        return
+    path = ray_address_file()
+    try:
+        recorded = path.read_text().strip()
+    except (OSError, UnicodeDecodeError):
+        return  # no record: Ray looks for a head itself, and says so when there is none
+    host, sep, port = recorded.rpartition(":")
+    try:
+        if not sep or not port.isdigit():
+            raise OSError("not HOST:PORT")
+        with socket.create_connection((host.strip("[]"), int(port)), timeout=ADDRESS_TIMEOUT_S):
+            pass
+    except (OSError, ValueError):
+        raise AvoXaiError(f"--ray-address auto: {path} names the Ray head {recorded or '(nothing)'}, and none "
+                          "answers there (a head that died leaves the file behind); delete the file, start a head "
+                          "with ray start --head, or give --ray-address HOST:PORT") from None
+
+
 def _check_address(address: str) -> None:
     """A one-line error within seconds for an address where no Ray head listens."""
-    if address in ("auto", "local"):
+    if address == "local":
+        return
+    if address == "auto":
+        _check_auto()
         return
     text = address.removeprefix("ray://")
     host, sep, port = text.rpartition(":")

@@ -11,9 +11,11 @@ from pathlib import Path
 import cv2
 import pandas as pd
 
+from avo_xai._opencv import read_image
 from avo_xai.errors import ResultError
 from avo_xai.report.html import Figure, Section, figure_to_png, key_values, png_data_uri, table
 from avo_xai.results import MANIFEST, ResultKind, kind_named, read_manifest
+from avo_xai.stats.bootstrap import MIN_INTERVAL_FRAMES, TOO_FEW_FRAMES, row_note
 
 RERUN = "rerun the command that wrote the folder"
 
@@ -22,10 +24,11 @@ RERUN = "rerun the command that wrote the folder"
 DAMAGE = (KeyError, IndexError, TypeError, ValueError, AttributeError, cv2.error)
 
 #: what the intervals of every report are (one sentence, for any section that shows them)
-INTERVALS_NOTE = ("Intervals are circular block-bootstrap percentile intervals over frames (blocks of "
-                  "consecutive frames, since neighbouring frames are correlated; percentiles widened for the "
-                  "number of blocks); a difference is the first model minus the second, both resampled on the "
-                  "same frames.")
+INTERVALS_NOTE = ("Intervals are circular block-bootstrap intervals over frames (blocks of consecutive frames, "
+                  "since neighbouring frames are correlated; the estimate plus or minus a t quantile for the "
+                  "number of blocks times the bootstrap standard error); a difference is the first model minus "
+                  "the second, both resampled on the same frames. On fewer than "
+                  f"{MIN_INTERVAL_FRAMES} frames there is none ({TOO_FEW_FRAMES}): it would not hold its 95 %.")
 
 #: tables several kinds write, with the columns the shared sections read
 SHARED_TABLES: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
@@ -71,7 +74,7 @@ class ResultFolder:
     def png_uri(self, path: Path, width: int | None = None) -> str:
         """A PNG of the folder as a data URI, shrunk to ``width`` pixels (a print-resolution
         sheet in a page)."""
-        img = cv2.imread(str(path))
+        img = read_image(path)
         if img is None:
             raise ResultError(f"{path} is not a readable image; {RERUN}")
         if width is not None and img.shape[1] > width:
@@ -92,6 +95,9 @@ class ResultFolder:
         except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError, ValueError) as err:
             first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
             raise ResultError(f"{p} is not a readable CSV table ({first}); {RERUN}") from None
+        # a row whose every value is NaN (not even its model or frame) holds nothing to show: left
+        # out, so that a table of nothing but such rows reads as empty (report --from warns of it)
+        df = df.dropna(how="all").reset_index(drop=True) if len(df) else df
         columns, numeric = {**SHARED_TABLES, **self.kind.tables}.get(name, ((), ()))
         missing = [c for c in columns if c not in df.columns]
         if missing:
@@ -123,7 +129,7 @@ class ResultFolder:
         return p
 
     def image(self, path: Path):
-        img = cv2.imread(str(path))
+        img = read_image(path)
         if img is None:
             raise ResultError(f"{path} is not a readable image; {RERUN}")
         return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
@@ -197,14 +203,14 @@ def _num(v: float) -> str:
 
 def difference_sentence(row) -> str:
     """``avo - deepvo: -0.12 [95 % CI -0.3, 0.05]: no significant difference`` for one row of a
-    differences table (with ``statistic, `` in front when the row names one)."""
+    differences table (with ``statistic, `` in front when the row names one); ``avo - deepvo:
+    -0.12 (too few frames for an interval)`` and no verdict where the row has no interval."""
     level = row.get("level", 0.95)
     level = 0.95 if pd.isna(level) else float(level)
     lo, hi = row["ci_low"], row["ci_high"]
-    if pd.isna(lo) or pd.isna(hi):
-        verdict = "no interval (too few frames)"
-    else:
-        verdict = "significant" if lo > 0 or hi < 0 else "no significant difference"
     head = f"{row['statistic']}, " if "statistic" in row and not pd.isna(row["statistic"]) else ""
+    if pd.isna(lo) or pd.isna(hi):  # no interval, so no verdict either way
+        return f"{head}{row['model_a']} - {row['model_b']}: {_num(row['difference'])} ({row_note(row)})"
+    verdict = "significant" if lo > 0 or hi < 0 else "no significant difference"
     return (f"{head}{row['model_a']} - {row['model_b']}: {_num(row['difference'])} "
             f"[{100 * level:g} % CI {_num(lo)}, {_num(hi)}]: {verdict}")

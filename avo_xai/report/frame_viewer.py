@@ -28,6 +28,7 @@ from urllib.parse import quote
 import cv2
 import pandas as pd
 
+from avo_xai._opencv import read_image
 from avo_xai._progress import tqdm
 from avo_xai.errors import ResultError
 from avo_xai.report.html import Figure, Section, Table, Viewer, figure_to_png, linked_table, png_data_uri
@@ -51,6 +52,9 @@ EMBED_MAX_WIDTH = 2400
 #: the most rows a per-frame table shows in the report; a longer one stays a CSV file beside it
 #: (the viewer still shows each frame's rows)
 PER_FRAME_ROWS = 600
+
+#: resolution of the small plot above a per-frame table
+PLOT_DPI = 90
 
 #: what the map toggle calls each map
 MAP_LABELS = {"combined": "magnitude", "prev": "magnitude (previous frame)",
@@ -209,22 +213,42 @@ def frame_rows(folder: str | Path) -> tuple[list[str], dict[str, list[list[str]]
     return columns, rows
 
 
+def per_frame_plot_uri(df: pd.DataFrame) -> tuple[str, str]:
+    """The small plot of a per-frame table (its numeric columns over frames) as a data URI and
+    its caption; empty strings when there is nothing to draw."""
+    from avo_xai.viz.per_frame_plot import MAX_PANELS, group_columns, per_frame_plot, plotted_columns
+
+    fig = per_frame_plot(df)
+    if fig is None:
+        return "", ""
+    columns = plotted_columns(df)
+    shown = "" if len(columns) <= MAX_PANELS else f" (the first {MAX_PANELS} of its {len(columns)} numeric columns)"
+    keys = [c for c in group_columns(df) if df[c].nunique(dropna=False) > 1]
+    lines = f", a line for each {' and '.join(keys)}" if keys else ""
+    return (png_data_uri(figure_to_png(fig, dpi=PLOT_DPI, tight=False)),
+            f"the columns of the per-frame table below over frames{shown}{lines}")
+
+
 def per_frame_table(df: pd.DataFrame, file_name: str, viewer: bool = True) -> Table:
-    """A per-frame table with its frames linked to the viewer (``viewer``: the report has one),
-    or, past :data:`PER_FRAME_ROWS` rows, a link to its CSV file beside the report (which then
-    stays small)."""
+    """A per-frame table under a small plot of its columns over frames, folded (a closed
+    ``<details>``: a long table of numbers does not push the rest of the report away), with its
+    frames linked to the viewer (``viewer``: the report has one); past :data:`PER_FRAME_ROWS`
+    rows, a link to its CSV file beside the report (which then stays small) under the plot."""
+    plot, plot_caption = per_frame_plot_uri(df)
     if len(df) <= PER_FRAME_ROWS:
-        if not viewer:
-            return linked_table(df, "per frame", link_columns=())
-        return linked_table(df, "per frame (a frame number selects it in the viewer)")
+        t = linked_table(df, link_columns=("frame",) if viewer else ())
+        links = ", a frame number selects it in the viewer" if viewer else ""
+        return Table(html=t.html, caption="per frame", plot=plot, plot_caption=plot_caption, collapsed=True,
+                     summary=f"the table per frame: {len(df)} rows of {file_name} (click to show{links})")
     shown = ", and each frame's rows show under its panel in the viewer" if viewer else ""
     return Table(html=f'<p>{len(df)} rows, too many to show here: they are in <a href="{quote(file_name)}">'
-                      f"{html.escape(file_name)}</a> beside this report{shown}.</p>", caption="per frame")
+                      f"{html.escape(file_name)}</a> beside this report{shown}.</p>", caption="per frame",
+                 plot=plot, plot_caption=plot_caption)
 
 
 # -- the viewer -----------------------------------------------------------------------------------
 def _jpeg_uri(path: Path) -> str:
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    img = read_image(path, cv2.IMREAD_COLOR)
     if img is None:
         raise ResultError(f"{path} is not a readable image; {_RERUN}")
     if img.shape[1] > EMBED_MAX_WIDTH:
@@ -361,5 +385,5 @@ def prediction_sections(folder: str | Path, compact: bool = False, viewer: bool 
 
 
 __all__ = ["ANIMATION_BUDGET", "EMBED_BUDGET", "EMBED_MAX_WIDTH", "FRAMES_FILE", "JPEG_QUALITY", "PER_FRAME_ROWS",
-           "FrameIndex", "embedded_size", "frame_rows", "per_frame_table", "prediction_sections", "read_frame_index",
-           "read_prediction", "viewer_section"]
+           "PLOT_DPI", "FrameIndex", "embedded_size", "frame_rows", "per_frame_plot_uri", "per_frame_table",
+           "prediction_sections", "read_frame_index", "read_prediction", "viewer_section"]

@@ -43,8 +43,16 @@ class Figure:
 
 @dataclass
 class Table:
+    """A table of a section. ``plot`` (a data URI): a small figure of the table shown above it;
+    ``collapsed``: the table folds into a closed ``<details>`` whose line reads ``summary`` (a
+    long per-frame table, below its plot). Every table scrolls sideways inside its own box."""
+
     html: str
     caption: str = ""
+    plot: str = ""
+    plot_caption: str = ""
+    collapsed: bool = False
+    summary: str = ""
 
 
 @dataclass
@@ -73,12 +81,13 @@ def png_data_uri(data: bytes) -> str:
     return "data:image/png;base64," + base64.b64encode(data).decode("ascii")
 
 
-def figure_to_png(fig, dpi: int = 110) -> bytes:
-    """A matplotlib figure as PNG bytes (the figure is closed)."""
+def figure_to_png(fig, dpi: int = 110, tight: bool = True) -> bytes:
+    """A matplotlib figure as PNG bytes (the figure is closed); ``tight`` crops it to what it
+    draws (one more drawing of the figure: a figure laid out to its edges needs none)."""
     import matplotlib.pyplot as plt
 
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=dpi, bbox_inches="tight")
+    fig.savefig(buf, format="png", dpi=dpi, bbox_inches="tight" if tight else None)
     plt.close(fig)
     return buf.getvalue()
 
