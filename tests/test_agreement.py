@@ -10,7 +10,7 @@ import pandas as pd
 import pytest
 import torch
 
-from avo_xai.analyses.agreement import agreement_scores, object_masses, spearman_rows
+from avo_xai.stats.agreement import agreement_scores, object_masses, spearman_rows
 from avo_xai.analyses.object_effects import RenderedObjects, run_object_effects
 from avo_xai.attribution.engine import AttributionSettings
 from avo_xai.data.kitti import KittiOdometry
@@ -56,7 +56,7 @@ def linear_run(world):
     card = ModelCard(kind="python", arch="test", path=None, sha256="1" * 64, input_size=INPUT)
     seq = KittiOdometry(world).sequence("00")
     source = RenderedObjects(seq, cache=False)
-    run = run_object_effects({"lin": (model, card)}, source, range(3, 11), AttributionSettings(target="tz", steps=8),
+    run = run_object_effects({"lin": (model, card)}, source, range(1, 12), AttributionSettings(target="tz", steps=8),
                              methods=["ig", "saliency"], max_objects=6, classes=False, progress=False)
     return model, source, run
 
@@ -167,3 +167,94 @@ def test_rendering_only_the_removed_pixels_equals_the_whole_frame(world):
         pixels = np.isin(frame.object_id, edit.affected(w, 7))
         assert pixels.any()
         assert np.array_equal(edit.render_over(w, 7, frame.rgb, pixels), edit.render(w, 7).rgb)
+
+
+def test_the_trust_check_scores_each_method_and_flags_by_its_interval(world):
+    """The agreement check of trust, at CI size: each method's spearman with its interval in
+    trust.csv, and the flag set exactly where the interval holds 0."""
+    from avo_xai.analyses.trust import TrustSettings, run_trust
+
+    model = as_vo_model(LeftHalfSpeed())
+    card = ModelCard(kind="python", arch="test", path=None, sha256="2" * 64, input_size=INPUT)
+    seq = KittiOdometry(world).sequence("00")
+    result = run_trust({"lin": (model, card)}, seq, range(1, 12), AttributionSettings(target="tz", steps=8),
+                       TrustSettings(methods=("ig", "saliency"), checks=("agreement",), agreement_objects=4),
+                       progress=False)
+    table = pd.concat(result.rows, ignore_index=True) if isinstance(result.rows, list) else result.rows
+    got = table[table.check == "agreement"].pivot_table(index="method", columns="metric", values="value")
+    assert set(got.index) == {"ig", "saliency"}
+    assert got.loc["ig", "spearman"] > 0.7 and got.loc["ig", "flagged"] == 0.0
+    for method, r in got.iterrows():
+        assert -1 <= r.spearman_lo <= r.spearman <= r.spearman_hi <= 1
+        assert r.flagged == float(r.spearman_lo <= 0 <= r.spearman_hi)
+
+
+def _cli(*args):
+    from avo_xai.cli.main import main
+
+    return main([str(a) for a in args])
+
+
+@pytest.mark.slow
+def test_remove_each_object_on_builtin_07_scores_three_methods(tiny_checkpoints, tmp_path, capsys):
+    out = tmp_path / "each"
+    models = f"{tiny_checkpoints['avo']},{tiny_checkpoints['deepvo']}"
+    assert _cli("counterfactual", "--seq", "07", "--frames", "100:150", "--edit", "remove-each-object", "--agreement",
+                "ig,saliency,input_x_gradient", "--max-objects", "3", "--steps", "4", "--models", models,
+                "--out", out) == 0, capsys.readouterr().err
+    said = capsys.readouterr().out
+    objects = pd.read_csv(out / "objects.csv")
+    assert list(objects.columns) == ["model", "method", "frame", "object_id", "object_class", "area", "x_min", "x_max",
+                                     "y_min", "y_max", "mass_abs", "mass_signed", "effect"]
+    assert set(objects.method) == {"ig", "saliency", "input_x_gradient"} and set(objects.frame) == set(range(100, 150))
+    assert objects.groupby(["model", "method", "frame"]).size().max() <= 3
+    assert {"car", "person"} & set(objects.object_class) and "building" not in set(objects.object_class)
+    effects = pd.read_csv(out / "effects.csv")
+    assert {"object_id", "object_class", "object_area", "delta_trans_m", "effect"} <= set(effects.columns)
+    agreement = pd.read_csv(out / "agreement.csv")
+    assert len(agreement) == 6 and agreement.spearman.between(-1, 1).all()
+    assert (agreement.spearman_lo <= agreement.spearman).all() and (agreement.spearman <= agreement.spearman_hi).all()
+    assert len(pd.read_csv(out / "agreement_differences.csv")) == 2 * 3
+    timeline = pd.read_csv(out / "class_timeline.csv")
+    assert {"salient_class", "causal_class"} <= set(timeline.columns)
+    assert "spearman(|mass|, |effect|)" in said
+    html = (out / "report.html").read_text()
+    assert "Do the maps point at what the estimate depends on?" in html and "approximate: inpainted" not in html
+    assert _cli("report", "--from", out, "--out", tmp_path / "again.html") == 0, capsys.readouterr().err
+
+
+def test_remove_each_object_on_real_frames_inpaints_the_mask_components(kitti_mini, tiny_checkpoints, tmp_path,
+                                                                         capsys):
+    """On real frames the objects are the components of the vehicle and person classes; a frame
+    whose mask holds none has no rows, and the run says so."""
+    import cv2
+
+    masks = tmp_path / "masks"
+    masks.mkdir()
+    for f in range(16):
+        label = np.full((370, 1226), 7, np.uint8)  # road
+        if f not in (9, 10):  # frames 9 and 10: no object at all
+            label[200:260, 100:220] = 26  # a car
+            label[180:300, 900:940] = 24  # a person
+        cv2.imwrite(str(masks / f"{f:06d}.png"), label)
+    out = tmp_path / "real"
+    assert _cli("counterfactual", "--kitti-root", kitti_mini, "--seq", "06", "--frames", "2:15", "--edit",
+                "remove-each-object", "--seg-masks", masks, "--agreement", "ig,saliency", "--steps", "4", "--models",
+                tiny_checkpoints["avo"], "--out", out) == 0, capsys.readouterr().err
+    captured = capsys.readouterr()
+    assert "the pairs ending at frames 10 (1 of 13) have no object to remove" in captured.out
+    assert "approximate: inpainted" in captured.err
+    objects = pd.read_csv(out / "objects.csv")
+    assert 10 not in set(objects.frame) and set(objects.object_class) == {"car", "person"}
+    assert "approximate: inpainted" in (out / "report.html").read_text()
+
+
+def test_remove_each_object_runs_alone(tiny_checkpoints, capsys):
+    from helpers import one_error_line
+
+    assert _cli("counterfactual", "--edit", "remove-each-object", "--edit", "remove-moving", "--models",
+                tiny_checkpoints["avo"]) != 0
+    assert "runs alone" in one_error_line(capsys.readouterr().err)
+    assert _cli("counterfactual", "--edit", "remove-moving", "--agreement", "ig", "--models",
+                tiny_checkpoints["avo"]) != 0
+    assert "--edit remove-each-object" in one_error_line(capsys.readouterr().err)

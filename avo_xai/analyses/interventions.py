@@ -23,7 +23,7 @@ from typing import Protocol, runtime_checkable
 import cv2
 import numpy as np
 
-from avo_xai.data.synthetic.edits import SceneEdit, check_builtin_edit, generated_world
+from avo_xai.data.synthetic.edits import SceneEdit, check_builtin_edit, checked_render, generated_world
 from avo_xai.errors import DataError
 
 MaskFn = Callable[[int, tuple[int, int]], np.ndarray]
@@ -104,18 +104,8 @@ class RenderedIntervention:
         return self.edit.kind != "freeze-moving"
 
     def _render_original(self, frame: int):
-        """Frame ``frame`` as the generator renders it, checked against the file on disk: the
-        world must render every frame an effect uses as it is there, or an edit would compare
-        two worlds (a frame altered after generation would show its alteration as an effect)."""
-        rendered = self.world.render(frame)
-        if self.sequence is not None:
-            disk = self.sequence.load_rgb(frame)
-            if disk.shape != rendered.rgb.shape or not np.array_equal(disk, rendered.rgb):
-                raise DataError(f"{self.sequence.frame_path(frame)} (frame {frame}) differs from what the generator "
-                                f"renders from {self.sequence.seq_dir / 'synthetic.json'} (edited files, or another "
-                                "generator); regenerate the sequence (avo-xai synth, or delete the built-in data's "
-                                "cache folder)")
-        return rendered
+        """Frame ``frame`` as the generator renders it, checked against the file on disk."""
+        return checked_render(self.world, self.sequence, frame)
 
     def _render_edited(self, frame: int) -> EditedFrame:
         original = self._original(frame)  # checked against the disk before the edit is rendered

@@ -6,22 +6,14 @@ pair alone). The effect of an object is the change of the explained target (``--
 quantity the maps attribute) when it is removed, with its sign. The maps of the original pair
 are computed once per model and method, and every object's mass is read off them.
 
-Two sources of objects:
-
-- :class:`RenderedObjects`: the built-in world (any sequence the generator wrote), whose
-  instance masks number its objects; each removal is re-rendered, exact, and the renders are
-  cached on disk by world, frame and object;
-- :class:`InpaintedObjects`: real frames, whose objects are the connected components of the
-  vehicle and person classes of segmentation masks, filled by OpenCV's inpainting (approximate).
+The objects come from :mod:`avo_xai.data.objects` (re-rendered on the built-in world, inpainted
+on real frames).
 
 At the class level each class's mass is set beside the effect of removing the whole class.
 """
 
 from __future__ import annotations
 
-import hashlib
-import os
-import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -31,203 +23,16 @@ import numpy as np
 import pandas as pd
 
 from avo_xai._progress import tqdm
-from avo_xai.analyses.agreement import OBJECT_COLUMNS, agreement_scores, class_timeline, object_masses
 from avo_xai.data.frames import resize_rgb
-from avo_xai.data.labels import CITYSCAPES_LABELS
+from avo_xai.data.objects import InpaintedObjects, RenderedObjects, VisibleObject
 from avo_xai.errors import AvoXaiError
+from avo_xai.stats.agreement import OBJECT_COLUMNS, agreement_scores, class_timeline, object_masses
 
-_NAME_OF_ID = {lab.id: lab.name for lab in CITYSCAPES_LABELS if lab.id >= 0}
-_ID_OF_NAME = {name: i for i, name in _NAME_OF_ID.items()}
-#: the classes whose connected components count as objects on real frames
-REAL_OBJECT_CLASSES = ("car", "truck", "bus", "person", "rider", "motorcycle", "bicycle", "train", "caravan",
-                       "trailer")
 #: the edit of every row of a per-object run, as effects.csv names it
 EACH_OBJECT_EDIT = "remove-each-object"
-#: connected components smaller than this share of the frame are not objects (mask noise)
-MIN_OBJECT_AREA = 1e-4
-
-
-@dataclass(frozen=True)
-class VisibleObject:
-    """One object of the pair ending at ``frame``: its id, class, pixels in frames t-1 and t."""
-
-    frame: int
-    object_id: int
-    object_class: str
-    prev: np.ndarray  # (H, W) bool, its pixels in frame t-1
-    cur: np.ndarray  # (H, W) bool, in frame t
-
-    @property
-    def area(self) -> float:
-        """Share of the pair's pixels the object covers (mean over both frames)."""
-        return 0.5 * float(self.prev.mean() + self.cur.mean())
-
-    def bounds(self) -> tuple[int, int, int, int]:
-        """x_min, x_max, y_min, y_max over both frames (pixels of the frame)."""
-        ys, xs = np.nonzero(self.prev | self.cur)
-        return int(xs.min()), int(xs.max()), int(ys.min()), int(ys.max())
-
-
-# -- renders cached on disk --------------------------------------------------------------------------
-class RenderCache:
-    """Edited frames of a generated world, one PNG per (world, frame, edit) under the avo-xai
-    cache folder; an entry that does not decode to the frame's size is rendered again."""
-
-    def __init__(self, seq_dir: Path, root: Path | None = None, enabled: bool = True) -> None:
-        from avo_xai.data.builtin import cache_dir
-        from avo_xai.data.synthetic.writer import GENERATOR_VERSION
-
-        record = (Path(seq_dir) / "synthetic.json").read_bytes()
-        key = hashlib.sha256(GENERATOR_VERSION.encode() + b"\0" + record).hexdigest()[:20]
-        self.folder = (root or cache_dir() / "renders") / key
-        self.enabled = enabled
-        self._warned = False
-
-    def get(self, frame: int, edit: str, shape: tuple[int, ...], make) -> np.ndarray:
-        path = self.folder / f"{frame:06d}-{edit.replace(':', '_').replace(',', '+')}.png"
-        if self.enabled and path.is_file():
-            img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-            if img is not None and img.shape == shape:
-                return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
-        rgb = make()
-        if self.enabled:
-            self._put(path, rgb)
-        return rgb
-
-    def _put(self, path: Path, rgb: np.ndarray) -> None:
-        try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp.png")
-            if not cv2.imwrite(str(tmp), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)):
-                raise OSError(f"OpenCV could not write {tmp}")
-            os.replace(tmp, path)
-        except OSError as err:
-            if not self._warned:
-                warnings.warn(f"the render cache {self.folder} cannot be written ({err}); rendering every edited "
-                              "frame afresh", stacklevel=3)
-                self._warned = True
-
-
-class RenderedObjects:
-    """The objects of a generated sequence, removed one at a time by re-rendering."""
-
-    exact = True
-    method = "exact: re-rendered by the generator without the object (what was behind it is drawn)"
-
-    def __init__(self, sequence, cache: bool = True) -> None:
-        from avo_xai.analyses.interventions import RenderedIntervention
-        from avo_xai.data.synthetic.edits import SceneEdit, generated_world
-
-        self.sequence = sequence
-        self.world = generated_world(sequence.seq_dir)
-        # the original frames, each checked against the files on disk before it is used
-        self._originals = RenderedIntervention(self.world, SceneEdit("remove-moving"), sequence)
-        self.renders = RenderCache(sequence.seq_dir, enabled=cache)
-
-    def original(self, frame: int):
-        return self._originals._original(frame)
-
-    def objects(self, frame: int) -> list[VisibleObject]:
-        """The objects of the pair ending at ``frame`` (every class but buildings), largest first."""
-        from avo_xai.data.synthetic.edits import BOX_CLASSES, OBJECT_CLASSES
-
-        wanted = {BOX_CLASSES[c] for c in OBJECT_CLASSES}
-        prev, cur = self.original(frame - 1), self.original(frame)
-        labels = {}
-        for f in (frame - 1, frame):
-            boxes = self.world.boxes_at(f)
-            labels.update(zip(boxes.obj.tolist(), boxes.label.tolist()))
-        ids = np.union1d(np.unique(prev.object_id), np.unique(cur.object_id))
-        found = [VisibleObject(frame, int(i), _NAME_OF_ID[labels[int(i)]], prev.object_id == i, cur.object_id == i)
-                 for i in ids if i > 0 and labels.get(int(i)) in wanted]
-        return sorted(found, key=lambda o: (-o.area, o.object_id))
-
-    def without(self, obj: VisibleObject) -> tuple[np.ndarray, np.ndarray]:
-        """Frames t-1 and t without the object (RGB, the frames' size)."""
-        from avo_xai.data.synthetic.edits import SceneEdit
-
-        edit = SceneEdit("remove-object", objects=(obj.object_id,))
-        return tuple(self._render(f, edit) for f in (obj.frame - 1, obj.frame))
-
-    def without_class(self, frame: int, name: str) -> tuple[np.ndarray, np.ndarray]:
-        from avo_xai.data.synthetic.edits import SceneEdit
-
-        edit = SceneEdit("remove-class", (name,))
-        return tuple(self._render(f, edit) for f in (frame - 1, frame))
-
-    def class_mask(self, frame: int, name: str) -> np.ndarray:
-        """The pixels of Cityscapes class ``name`` in the original frame."""
-        return self.original(frame).semantic == _ID_OF_NAME[name]
-
-    def _render(self, frame: int, edit) -> np.ndarray:
-        shape = (*self.sequence.image_size, 3)
-        original = self.original(frame)  # the world is checked against the disk before any edit of the frame
-
-        def make() -> np.ndarray:  # only the removed objects' rays are cast again
-            pixels = np.isin(original.object_id, edit.affected(self.world, frame))
-            return edit.render_over(self.world, frame, original.rgb, pixels)
-
-        return self.renders.get(frame, edit.name, shape, make)
-
-
-class InpaintedObjects:
-    """Real frames: objects are connected components of the vehicle and person classes of the
-    masks (``segmentation``: a :class:`~avo_xai.analyses.segmentation.SegmentationSource`); a
-    removed object is filled by OpenCV's inpainting in both frames (in frame t-1 where a
-    component of its class overlaps the object's pixels of frame t, grown a little)."""
-
-    exact = False
-    method = "approximate: inpainted (the removed pixels are filled from the pixels around them, not rendered)"
-
-    def __init__(self, sequence, segmentation, dilate: int = 2, radius: int = 5) -> None:
-        self.sequence, self.segmentation, self.dilate, self.radius = sequence, segmentation, dilate, radius
-        by_name = {c.name.lower(): c.value for c in segmentation.label_set.classes}
-        self._values = {c: by_name[c] for c in REAL_OBJECT_CLASSES if c in by_name}
-        if not self._values:
-            raise AvoXaiError(f"the masks ({segmentation.origin}) have none of the classes whose components are "
-                              f"objects ({', '.join(REAL_OBJECT_CLASSES)}); give masks with vehicle and person "
-                              "classes, or --class-map to name them")
-
-    def class_mask(self, frame: int, name: str) -> np.ndarray:
-        labels = self.segmentation.labels(frame, tuple(self.sequence.image_size))
-        return labels == self._values[name] if name in self._values else np.zeros(labels.shape, bool)
-
-    def _components(self, frame: int) -> list[tuple[str, np.ndarray]]:
-        out = []
-        for name in self._values:
-            n, comp = cv2.connectedComponents(self.class_mask(frame, name).astype(np.uint8), connectivity=8)
-            for k in range(1, n):
-                mask = comp == k
-                if mask.mean() >= MIN_OBJECT_AREA:
-                    out.append((name, mask))
-        return out
-
-    def objects(self, frame: int) -> list[VisibleObject]:
-        kernel = np.ones((2 * self.dilate + 1,) * 2, np.uint8)
-        before = self._components(frame - 1)
-        found = []
-        for k, (name, cur) in enumerate(self._components(frame), start=1):
-            grown = cv2.dilate(cur.astype(np.uint8), kernel).astype(bool)
-            prev = np.zeros_like(cur)
-            for other, mask in before:
-                if other == name and (mask & grown).any():
-                    prev |= mask
-            found.append(VisibleObject(frame, k, name, prev, cur))
-        return sorted(found, key=lambda o: (-o.area, o.object_id))
-
-    def _fill(self, frame: int, mask: np.ndarray) -> np.ndarray:
-        rgb = self.sequence.load_rgb(frame)
-        if not mask.any():
-            return rgb
-        kernel = np.ones((2 * self.dilate + 1,) * 2, np.uint8)
-        grown = cv2.dilate(mask.astype(np.uint8), kernel)
-        return cv2.inpaint(rgb, grown * 255, self.radius, cv2.INPAINT_TELEA)
-
-    def without(self, obj: VisibleObject) -> tuple[np.ndarray, np.ndarray]:
-        return self._fill(obj.frame - 1, obj.prev), self._fill(obj.frame, obj.cur)
-
-    def without_class(self, frame: int, name: str) -> tuple[np.ndarray, np.ndarray]:
-        return tuple(self._fill(f, self.class_mask(f, name)) for f in (frame - 1, frame))
+__all__ = ["EACH_OBJECT_EDIT", "InpaintedObjects", "ObjectRun", "RenderedObjects", "VisibleObject",
+           "object_figures", "object_sections", "object_viewer_rows", "run_object_effects",
+           "write_object_counterfactual"]
 
 
 # -- the run ------------------------------------------------------------------------------------------
@@ -397,7 +202,7 @@ def run_object_effects(models: dict[str, tuple[Any, Any]], source, frames: range
     if len(objects):
         agreement, differences = agreement_scores(objects, seed=seed)
     else:
-        from avo_xai.analyses.agreement import AGREEMENT_COLUMNS, DIFFERENCE_COLUMNS
+        from avo_xai.stats.agreement import AGREEMENT_COLUMNS, DIFFERENCE_COLUMNS
 
         agreement, differences = pd.DataFrame(columns=AGREEMENT_COLUMNS), pd.DataFrame(columns=DIFFERENCE_COLUMNS)
     timeline = class_timeline(cls_table) if len(cls_table) and "method" in cls_table else pd.DataFrame()
@@ -457,7 +262,7 @@ def object_figures(folder) -> list[tuple[str, object]]:
 def object_sections(folder, exact: bool) -> list:
     """The report's sections on each object alone: the methods ranked per model with their
     intervals, mass against effect, and the salient class beside the causal one."""
-    from avo_xai.analyses.agreement import ranking
+    from avo_xai.stats.agreement import ranking
     from avo_xai.report.html import Figure, Section, table
 
     agreement = folder.csv("agreement.csv", required=False)

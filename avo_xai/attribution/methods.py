@@ -93,7 +93,9 @@ class SaliencyMethod:
     name, signed, completeness, pair_map = "saliency", True, False, False
 
     def __call__(self, p: FrameProblem):
-        return Saliency(p.forward).attribute(p.inputs, additional_forward_args=p.args, abs=False)
+        # inputs that ask for their gradient already: captum would set it and warn on every frame
+        inputs = tuple(x.detach().requires_grad_(True) for x in p.inputs)
+        return Saliency(p.forward).attribute(inputs, additional_forward_args=p.args, abs=False)
 
 
 class InputXGradientMethod:

@@ -21,7 +21,8 @@ from avo_xai.cli._options import ig_options
 #: what switches a check on where --checks names it: the option and its fix
 _SWITCHED_ON_BY = {"lags": "needs --lags K, the pairs back to attribute (e.g. --lags 8)",
                    "memory": "is switched off by --no-memory; drop it",
-                   "cascading_randomisation": "is switched off by --sanity-frames 0; give 1 or more"}
+                   "cascading_randomisation": "is switched off by --sanity-frames 0; give 1 or more",
+                   "agreement": "is switched off by --agreement-objects 0; give 1 or more"}
 
 
 def _check_named_checks_run(ts) -> None:
@@ -66,8 +67,17 @@ def _check_named_checks_run(ts) -> None:
 @click.option("--lags", type=click.IntRange(0, 64), default=0, show_default=True, metavar="K",
               help="Memory by frame: attribute the last K pairs of the window and the state before them "
                    "jointly (0: off; 8 is a usual choice).")
+@click.option("--agreement-objects", type=click.IntRange(0, 1000), default=5, show_default=True, metavar="N",
+              help="Agreement with the interventions: the largest N objects of each pair removed alone (the built-in "
+                   "world, or real frames with --seg-masks), each method's mass on them scored against the effect "
+                   "(0: off).")
+@click.option("--seg-masks", type=click.Path(path_type=Path), default=None,
+              help="On real frames: label PNGs, one per frame, whose vehicle and person components are the objects "
+                   "of the agreement check (inpainted away) and the classes of feature_ablation.")
+@click.option("--class-map", type=click.Path(path_type=Path), default=None, help="JSON class map of the masks.")
 @click.option("--checks", default=None, help="Comma-separated trust checks to run (default: all that the options "
-              "ask for): coverage, input_dependence, cascading_randomisation, faithfulness, memory, lags.")
+              "ask for): coverage, input_dependence, cascading_randomisation, faithfulness, memory, lags, "
+              "agreement.")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--workers", type=int, default=None, metavar="N",
               help="Check the models in parallel on a local Ray cluster of N worker processes, one task a model "
@@ -77,7 +87,8 @@ def _check_named_checks_run(ts) -> None:
               help="Result folder (default: runs/trust-SEQ-START-END).")
 def trust(seq, frame_range, models, methods, device, kitti_root, camera, target, baseline, steps, tolerance,
           max_steps, no_cache, sanity_frames, sanity_steps, patch, curve_steps, n_random, road_every, no_memory, seed,
-          workers, ray_address, out, lags=0, checks=None, curve_backend="onnxruntime") -> None:
+          workers, ray_address, out, lags=0, checks=None, curve_backend="onnxruntime", agreement_objects=5,
+          seg_masks=None, class_map=None) -> None:
     """Trust checks of each model's explanations: trust.csv, curves and report.html."""
     from avo_xai._device import resolve_device
     from avo_xai.analyses.trust import TrustSettings, run_trust, write_trust
@@ -91,7 +102,7 @@ def trust(seq, frame_range, models, methods, device, kitti_root, camera, target,
     for m in method_list:
         make_method(m)  # unknown names fail before anything runs
     if out is not None:
-        check_result_out(out, "trust", kitti_root, models)
+        check_result_out(out, "trust", kitti_root, models, seg_masks, class_map)
     from avo_xai.cli._common import one_seq
 
     seq_id = one_seq(seq, "trust")
@@ -101,7 +112,7 @@ def trust(seq, frame_range, models, methods, device, kitti_root, camera, target,
                        sanity_steps=sanity_steps, patch=patch, curve_steps=curve_steps,
                        n_random=n_random, road_every=road_every, memory=not no_memory, seed=seed, lags=lags,
                        checks=tuple(split_list(checks, "--checks")) if checks else None,
-                       onnx_curves=curve_backend == "onnxruntime")
+                       onnx_curves=curve_backend == "onnxruntime", agreement_objects=agreement_objects)
     from avo_xai.trust import active_checks
 
     active_checks(ts)  # unknown check names and checks left off fail before any work
@@ -116,7 +127,13 @@ def trust(seq, frame_range, models, methods, device, kitti_root, camera, target,
     runner = open_runner(workers, ray_address, dev)
     loaded = load_models(split_list(models, "--models"), driver_device(runner, dev))
     labels = None
-    if "feature_ablation" in method_list:
+    if seg_masks is not None:
+        from avo_xai.analyses.segmentation import SegmentationSource
+
+        segmentation = SegmentationSource.for_sequence(sequence, seg_masks, class_map)
+        segmentation.require(range(frames.start - 1, frames.stop))
+        labels = segmentation.labels
+    elif "feature_ablation" in method_list:
         segmentation = builtin_segmentation(sequence)
         if segmentation is None:
             from avo_xai.errors import AvoXaiError

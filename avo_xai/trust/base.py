@@ -56,6 +56,7 @@ class TrustSettings:
     seed: int = 0
     checks: tuple | None = None
     onnx_curves: bool = True  # faithfulness curves on onnxruntime where the model exports its step
+    agreement_objects: int = 5  # objects removed alone per pair by the agreement check (0: off)
 
     def to_dict(self) -> dict:
         d = asdict(self)

@@ -158,6 +158,20 @@ def check_builtin_edit(edit: SceneEdit) -> None:
                             f"{', '.join(BOX_CLASSES)}")
 
 
+def checked_render(world: SyntheticSequence, sequence, frame: int) -> RenderedFrame:
+    """Frame ``frame`` as the generator renders it, checked pixel for pixel against the sequence's
+    file: the world must render every frame an effect uses as it is on disk, or an edit would
+    compare two worlds (a frame altered after generation would show its alteration as an effect)."""
+    rendered = world.render(frame)
+    if sequence is not None:
+        disk = sequence.load_rgb(frame)
+        if disk.shape != rendered.rgb.shape or not np.array_equal(disk, rendered.rgb):
+            raise DataError(f"{sequence.frame_path(frame)} (frame {frame}) differs from what the generator renders "
+                            f"from {sequence.seq_dir / 'synthetic.json'} (edited files, or another generator); "
+                            "regenerate the sequence (avo-xai synth, or delete the built-in data's cache folder)")
+    return rendered
+
+
 def generated_world(seq_dir: str | Path) -> SyntheticSequence:
     """The world a generated sequence folder was rendered from (its ``synthetic.json``), to be
     rendered again with edits; a one-line error for a folder the generator did not write or an

@@ -114,8 +114,10 @@ def agreement_scores(objects: pd.DataFrame, seed: int = 0) -> tuple[pd.DataFrame
             padded[method] = (mass, np.abs(effect), valid)
             iv = block_bootstrap(_spearman_statistic, mass, np.abs(effect), valid, seed=seed)
             top, chance = _top_share(g)
-            rows.append({"model": model, "method": method, "spearman": iv.estimate, "spearman_lo": iv.low,
-                         "spearman_hi": iv.high, "top_share": top, "chance_share": chance,
+            rows.append({"model": model, "method": method, "spearman": iv.estimate,
+                         # a correlation lies in [-1, 1]; the expanded percentiles of few blocks can pass it
+                         "spearman_lo": max(iv.low, -1.0) if iv.low == iv.low else iv.low,
+                         "spearman_hi": min(iv.high, 1.0) if iv.high == iv.high else iv.high, "top_share": top, "chance_share": chance,
                          "sign_agreement": _sign_agreement(g), "n_objects": len(g), "n_frames": len(frames),
                          "flagged": iv.holds_zero})
         for a, b in itertools.combinations(padded, 2):
