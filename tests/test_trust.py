@@ -9,6 +9,7 @@ import pandas as pd
 import pytest
 
 from avo_xai.cli.main import main
+from avo_xai.stats.bootstrap import TOO_FEW_FRAMES
 
 pytestmark = [pytest.mark.xdist_group("trust"), pytest.mark.slow]
 
@@ -36,7 +37,9 @@ def test_trust_bundle_holds_every_check(trust_run):
     assert set(t[t["method"] == "-"]["check"]) == {"input_dependence"}
     iv = pd.read_csv(trust_run / "intervals.csv")
     assert {"memory", "input_dependence"} <= set(iv["check"]) and {"interval", "difference"} == set(iv["kind"])
-    assert (iv["ci_low"] <= iv["estimate"] + 1e-12).all() and (iv["estimate"] <= iv["ci_high"] + 1e-12).all()
+    # four frames are too few for an interval that holds its 95 % (issue 34): estimates, empty bounds, a note
+    assert iv["estimate"].notna().all() and iv[["ci_low", "ci_high"]].isna().all().all()
+    assert (iv["note"] == TOO_FEW_FRAMES).all()
     stages = t[(t["check"] == "cascading_randomisation") & (t["metric"] == "spearman")]
     assert stages.groupby(["model", "method"]).size().min() >= 11  # head .. conv1
     road = t[(t["check"] == "deletion") & (t["stage"] == "road")]
@@ -57,7 +60,8 @@ def test_trust_bundle_holds_every_check(trust_run):
     manifest = json.loads((trust_run / "manifest.json").read_text())
     assert manifest["kind"] == "trust" and manifest["parameters"]["trust_methods"] == ["ig", "saliency"]
     html = (trust_run / "report.html").read_text()
-    assert "Cascading randomisation" in html and "Memory" in html and "CI" in html
+    assert "Cascading randomisation" in html and "Memory" in html and TOO_FEW_FRAMES in html
+    assert "]: no significant difference" not in html and "]: significant" not in html  # no verdict
 
 
 def test_report_from_rebuilds_the_trust_report(trust_run, tmp_path):

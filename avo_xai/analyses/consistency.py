@@ -62,8 +62,10 @@ class ConsistencyResult:
         """Per model: top-category switches, the dominant category and its share of frames,
         entropy (bits) of the top-category distribution; ``ci_low``/``ci_high`` (switch rate) and
         ``entropy_ci_low``/``entropy_ci_high`` are block-bootstrap intervals over frames
-        (``bootstrap``: arguments of :func:`~avo_xai.stats.bootstrap.block_bootstrap`). The
-        plug-in entropy of a resample is biased low, and so is its percentile interval."""
+        (``bootstrap``: arguments of :func:`~avo_xai.stats.bootstrap.block_bootstrap`), NaN with
+        ``note`` / ``entropy_note`` saying "too few frames for an interval" on fewer frames than
+        :data:`~avo_xai.stats.bootstrap.MIN_INTERVAL_FRAMES`. The plug-in entropy of a resample
+        is biased low."""
         frames = self.frame_table()
         ci = model_intervals(frames, self._statistics(frames), **bootstrap).set_index(["model", "statistic"])
         rows = []
@@ -79,7 +81,9 @@ class ConsistencyResult:
                          "dominant": counts.index[0], "dominant_share": float(p[0]),
                          "entropy_bits": float(-(p * np.log2(p)).sum()) + 0.0,  # + 0.0: no -0 for one category
                          "entropy_ci_low": ci.loc[(model, "entropy_bits"), "ci_low"],
-                         "entropy_ci_high": ci.loc[(model, "entropy_bits"), "ci_high"]})
+                         "entropy_ci_high": ci.loc[(model, "entropy_bits"), "ci_high"],
+                         "note": ci.loc[(model, "switch_rate"), "note"],
+                         "entropy_note": ci.loc[(model, "entropy_bits"), "note"]})
         return pd.DataFrame(rows)
 
     def differences(self, **bootstrap) -> pd.DataFrame:

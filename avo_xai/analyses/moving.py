@@ -43,7 +43,8 @@ def share_to_area_ratio(share: np.ndarray, area: np.ndarray) -> np.ndarray:
 
 
 #: the statistic behind ``share_to_area_ratio``, for intervals and paired differences
-RATIO = {"share_to_area_ratio": FrameStatistic(("moving_share", "moving_area"), share_to_area_ratio)}
+RATIO = {"share_to_area_ratio": FrameStatistic(("moving_share", "moving_area"), share_to_area_ratio,
+                                              over="moving_area")}
 
 
 def moving_summary(table: pd.DataFrame, **bootstrap) -> pd.DataFrame:
@@ -61,7 +62,8 @@ def moving_summary(table: pd.DataFrame, **bootstrap) -> pd.DataFrame:
         rows.append({"model": model, "frames": len(g), "frames_with_moving_objects": len(seen),
                      "mean_share": share, "mean_area": area,
                      "share_to_area_ratio": share / area if len(seen) and area > 0 else np.nan,
-                     "ci_low": ci.loc[model, "ci_low"], "ci_high": ci.loc[model, "ci_high"]})
+                     "ci_low": ci.loc[model, "ci_low"], "ci_high": ci.loc[model, "ci_high"],
+                     "note": ci.loc[model, "note"]})
     return pd.DataFrame(rows)
 
 

@@ -142,7 +142,7 @@ def _each_object(sequence, frames, source, segmentation, models, dev, target, ba
     if (sequence.seq_dir / "synthetic.json").is_file():
         objects = RenderedObjects(sequence, cache=not no_cache)
     elif segmentation is None:
-        raise AvoXaiError(f"--edit remove-each-object on real frames needs masks of the objects: give --seg-masks DIR "
+        raise AvoXaiError("--edit remove-each-object on real frames needs masks of the objects: give --seg-masks DIR "
                           "(one label PNG per frame) or --segmenter NAME; its vehicle and person components are the "
                           "objects")
     else:

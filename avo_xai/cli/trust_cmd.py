@@ -141,6 +141,15 @@ def trust(seq, frame_range, models, methods, device, kitti_root, camera, target,
             raise AvoXaiError("--methods feature_ablation ablates segmentation classes, and this data has no "
                               "masks; drop it from --methods")
         labels = segmentation.labels
+    if agreement_objects and (ts.checks is None or "agreement" in ts.checks) and seg_masks is None \
+            and not (sequence.seq_dir / "synthetic.json").is_file():
+        if ts.checks is not None:
+            from avo_xai.errors import AvoXaiError
+
+            raise AvoXaiError("--checks agreement removes the objects of each pair: on real frames give --seg-masks DIR "
+                              "(its vehicle and person components are the objects)")
+        click.echo("avo-xai: note: the agreement check is skipped: these frames are not a generated world and no "
+                   "--seg-masks names their objects", err=True)
     from avo_xai.attribution.cache import AttributionCache
 
     cache = None if no_cache else AttributionCache()

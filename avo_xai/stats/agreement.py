@@ -16,7 +16,7 @@ interventions when its mass on an object predicts that effect. Per model and met
 - paired differences of ``spearman`` between methods, on the same frame resamples.
 
 A method whose ``spearman`` interval holds 0 is flagged: its maps do not rank the objects by what
-they do.
+they do. Without an interval (too few frames) a method is neither flagged nor cleared.
 """
 
 from __future__ import annotations
@@ -119,11 +119,12 @@ def agreement_scores(objects: pd.DataFrame, seed: int = 0) -> tuple[pd.DataFrame
                          "spearman_lo": max(iv.low, -1.0) if iv.low == iv.low else iv.low,
                          "spearman_hi": min(iv.high, 1.0) if iv.high == iv.high else iv.high, "top_share": top, "chance_share": chance,
                          "sign_agreement": _sign_agreement(g), "n_objects": len(g), "n_frames": len(frames),
-                         "flagged": iv.holds_zero})
+                         # no interval (too few frames): neither flagged nor cleared
+                         "flagged": iv.holds_zero if iv.defined else None})
         for a, b in itertools.combinations(padded, 2):
             iv = paired_difference(_spearman_statistic, padded[a], padded[b], seed=seed)
             diffs.append({"model": model, "method_a": a, "method_b": b, "difference": iv.estimate, "low": iv.low,
-                          "high": iv.high, "significant": iv.significant})
+                          "high": iv.high, "significant": iv.significant if iv.defined else None})
     return pd.DataFrame(rows, columns=AGREEMENT_COLUMNS), pd.DataFrame(diffs, columns=DIFFERENCE_COLUMNS)
 
 

@@ -55,8 +55,8 @@ class AgreementCheck(TrustCheck):
 
     def run(self, ctx: TrustContext) -> CheckOutput:
         source = object_source(ctx.stack.sequence, ctx.labels)
-        if source is None:  # real frames without masks: nothing to remove
-            return CheckOutput(rows=rows(ctx.name, "-", self.name, "no_objects_source", "", math.nan))
+        if source is None:  # real frames without masks: nothing to remove (the CLI says so)
+            return CheckOutput()
         size = tuple(ctx.model.input_size)
         per_frame = int(getattr(ctx.trust, "agreement_objects", 5))
         found = []
@@ -78,9 +78,10 @@ class AgreementCheck(TrustCheck):
                                   "effect": effect})
         table = pd.DataFrame(found)
         if not len(table):
-            return CheckOutput(rows=rows(ctx.name, "-", self.name, "n_objects", "", 0.0))
+            return CheckOutput()
         scores, _ = agreement_scores(table, seed=ctx.trust.seed)
-        parts = [rows(ctx.name, r.method, self.name, metric, "", float(getattr(r, metric)))
+        parts = [rows(ctx.name, r.method, self.name, metric, "",
+                      math.nan if getattr(r, metric) is None else float(getattr(r, metric)))
                  for r in scores.itertuples()
                  for metric in ("spearman", "spearman_lo", "spearman_hi", "top_share", "chance_share",
                                 "sign_agreement", "n_objects", "flagged")]

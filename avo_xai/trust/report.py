@@ -11,10 +11,13 @@ import pandas as pd
 from avo_xai.errors import ResultError
 from avo_xai.report.folder import INTERVALS_NOTE
 from avo_xai.report.html import Figure, Section, png_data_uri, table
+from avo_xai.stats.bootstrap import TOO_FEW_FRAMES, row_note
 from avo_xai.trust.base import TRUST_COLUMNS, registered_checks
 
 INTERVALS_FILE = "intervals.csv"
 INTERVAL_COLUMNS = ["check", "statistic", "model", "estimate", "ci_low", "ci_high", "kind"]
+#: written after INTERVAL_COLUMNS (a folder from before it has none): why a row has no bounds
+NOTE_COLUMN = "note"
 
 
 def figure_of(folder, name: str, caption: str) -> list[Figure]:
@@ -26,18 +29,23 @@ def figure_of(folder, name: str, caption: str) -> list[Figure]:
 def interval_rows(check: str, summary: pd.DataFrame | None = None, differences: pd.DataFrame | None = None,
                   model: str = "model") -> pd.DataFrame:
     """Rows of ``intervals.csv`` from a :func:`~avo_xai.stats.bootstrap.model_intervals` table
-    and a :func:`~avo_xai.stats.bootstrap.frame_differences` one."""
+    and a :func:`~avo_xai.stats.bootstrap.frame_differences` one: INTERVAL_COLUMNS and the
+    note (empty, or why the bounds are NaN: too few frames for an interval)."""
+    def notes(df: pd.DataFrame) -> list[str]:
+        return [row_note(r) for _, r in df.iterrows()]
+
     parts = []
     if summary is not None and len(summary):
         parts.append(pd.DataFrame({"check": check, "statistic": summary["statistic"], "model": summary[model],
                                    "estimate": summary["estimate"], "ci_low": summary["ci_low"],
-                                   "ci_high": summary["ci_high"], "kind": "interval"}))
+                                   "ci_high": summary["ci_high"], "kind": "interval", NOTE_COLUMN: notes(summary)}))
     if differences is not None and len(differences):
         parts.append(pd.DataFrame({"check": check, "statistic": differences["statistic"],
                                    "model": differences["model_a"] + " - " + differences["model_b"],
                                    "estimate": differences["difference"], "ci_low": differences["ci_low"],
-                                   "ci_high": differences["ci_high"], "kind": "difference"}))
-    return pd.concat(parts, ignore_index=True) if parts else pd.DataFrame(columns=INTERVAL_COLUMNS)
+                                   "ci_high": differences["ci_high"], "kind": "difference",
+                                   NOTE_COLUMN: notes(differences)}))
+    return pd.concat(parts, ignore_index=True) if parts else pd.DataFrame(columns=[*INTERVAL_COLUMNS, NOTE_COLUMN])
 
 
 def trust_summary(trust: pd.DataFrame) -> pd.DataFrame:
@@ -110,7 +118,8 @@ def trust_sections(folder, compact: bool = False) -> list[Section]:
     if iv is not None and len(iv):
         out.append(Section("Intervals", text=[
             "Every statistic of the checks below with its block-bootstrap interval, and every paired difference "
-            "between models (first minus second; an interval that holds 0 is no significant difference)."],
+            "between models (first minus second; an interval that holds 0 is no significant difference). A row "
+            f"without bounds has {TOO_FEW_FRAMES} (its note says so), and no verdict either way."],
             tables=[table(iv, index=False)],
             figures=figure_of(folder, "intervals", "the intervals of the table, one row each")))
     for check in registered_checks():
