@@ -14,3 +14,19 @@ def one_error_line(err: str) -> str:
     assert "Traceback" not in err, err
     assert len(lines) == 1 and lines[0].startswith("avo-xai: error: "), lines
     return lines[0]
+
+
+def cli(*args) -> int:
+    """Run the avo-xai command line in this process; returns its exit code."""
+    from avo_xai.cli.main import main
+
+    return main([str(a) for a in args])
+
+
+def write_module(folder, name: str, body: str):
+    """Write a Python file (a user's model, a family's script) from an indented text block."""
+    import textwrap
+
+    path = folder / name
+    path.write_text(textwrap.dedent(body))
+    return path

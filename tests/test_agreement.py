@@ -16,6 +16,7 @@ from avo_xai.attribution.engine import AttributionSettings
 from avo_xai.data.kitti import KittiOdometry
 from avo_xai.data.synthetic import SequenceSpec, write_sequence
 from avo_xai.models.protocol import ModelCard, as_vo_model
+from helpers import cli as _cli
 
 SIZE = (64, 208)
 INPUT = (32, 104)
@@ -188,11 +189,6 @@ def test_the_trust_check_scores_each_method_and_flags_by_its_interval(world):
         assert -1 <= r.spearman_lo <= r.spearman <= r.spearman_hi <= 1
         assert r.flagged == float(r.spearman_lo <= 0 <= r.spearman_hi)
 
-
-def _cli(*args):
-    from avo_xai.cli.main import main
-
-    return main([str(a) for a in args])
 
 
 @pytest.mark.slow

@@ -6,7 +6,6 @@ the same name from different folders get names of their own."""
 from __future__ import annotations
 
 import shutil
-import textwrap
 import warnings
 
 import numpy as np
@@ -14,12 +13,11 @@ import pandas as pd
 import pytest
 import torch
 
-from avo_xai.cli.main import main
 from avo_xai.errors import CheckpointError
 from avo_xai.models.contract import check_contract
 from avo_xai.models.protocol import as_vo_model
 
-from helpers import one_error_line
+from helpers import cli, one_error_line, write_module
 
 #: a recurrent model whose estimate reads only its state: the feature of the pair two steps back
 STATE_ONLY = '''
@@ -49,14 +47,7 @@ def build():
 '''
 
 
-def _write(folder, name: str, body: str):
-    path = folder / name
-    path.write_text(textwrap.dedent(body))
-    return path
-
-
-def _run(*args) -> int:
-    return main([str(a) for a in args])
+_write, _run = write_module, cli
 
 
 def _warnings(err: str) -> list[str]:

@@ -12,12 +12,11 @@ import numpy as np
 import pytest
 import torch
 
-from avo_xai.cli.main import main
 from avo_xai.errors import CheckpointError
 from avo_xai.models.contract import check_contract
 from avo_xai.models.registry import display_name, load_model
 
-from helpers import one_error_line
+from helpers import cli, one_error_line, write_module
 
 BASE = '''
 import numpy as np
@@ -49,14 +48,7 @@ def build_neg():
 '''
 
 
-def _write(folder, name: str, body: str):
-    path = folder / name
-    path.write_text(textwrap.dedent(body))
-    return path
-
-
-def _run(*args) -> int:
-    return main([str(a) for a in args])
+_write, _run = write_module, cli
 
 
 def _one_error_line(capsys) -> str:
