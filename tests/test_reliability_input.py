@@ -394,7 +394,7 @@ def test_synth_twice_with_one_seed_gives_byte_identical_folders(tmp_path: Path, 
     assert "frames/s" in capsys.readouterr().out  # timings are printed, not written
     files = sorted(p.relative_to(tmp_path / "a") for p in (tmp_path / "a").rglob("*") if p.is_file())
     assert files == sorted(p.relative_to(tmp_path / "b") for p in (tmp_path / "b").rglob("*") if p.is_file())
-    assert len(files) == 3 * 3 + 4  # images, semantics, moving masks + calib, times, synthetic.json, poses
+    assert len(files) == 4 * 3 + 4  # images, semantics, moving masks, instances + calib, times, synthetic.json, poses
     for rel in files:
         assert filecmp.cmp(tmp_path / "a" / rel, tmp_path / "b" / rel, shallow=False), rel
     info = json.loads((tmp_path / "a" / "sequences" / "04" / "synthetic.json").read_text())

@@ -186,7 +186,7 @@ def test_same_spec_gives_byte_identical_files_whatever_the_worker_count(tmp_path
     write_sequence(spec, tmp_path / "a", workers=1, progress=False)
     write_sequence(spec, tmp_path / "b", workers=2, progress=False)
     files = sorted(p.relative_to(tmp_path / "a") for p in (tmp_path / "a").rglob("*") if p.is_file())
-    assert len(files) == 3 * 8 + 4  # images, semantics, masks + calib, times, info, poses
+    assert len(files) == 4 * 8 + 4  # images, semantics, masks, instances + calib, times, info, poses
     for rel in files:
         assert filecmp.cmp(tmp_path / "a" / rel, tmp_path / "b" / rel, shallow=False), rel
     other = SequenceSpec(seq="03", n_frames=8, height=64, width=208, seed=6)
@@ -200,7 +200,7 @@ def test_written_layout_reads_as_kitti(written):
     assert seq.camera == "image_2" and seq.n_frames == SPEC.n_frames
     assert seq.image_size == (128, 416)
     assert seq.poses.shape == (SPEC.n_frames, 4, 4) and np.allclose(seq.poses[0], np.eye(4))
-    assert set(seq.aux_folders()) == {"semantic", "dynamic"}
+    assert set(seq.aux_folders()) == {"semantic", "dynamic", "instances"}
     assert len(seq.times) == SPEC.n_frames and np.isclose(seq.times[1] - seq.times[0], 0.1)
     sem = np.stack([seq.load_aux("semantic", i) for i in range(0, SPEC.n_frames, 4)])
     assert set(np.unique(sem)) <= {S.ROAD, S.SIDEWALK, S.BUILDING, S.POLE, S.TRAFFIC_LIGHT,
@@ -209,6 +209,13 @@ def test_written_layout_reads_as_kitti(written):
     assert {S.ROAD, S.BUILDING, S.SKY} <= set(np.unique(sem))
     dyn = np.stack([seq.load_aux("dynamic", i) for i in range(SPEC.n_frames)])
     assert set(np.unique(dyn)) <= {0, 255}
+    # instance masks: 16-bit object ids, 0 on ground and sky, one id per object on the boxes
+    inst = np.stack([seq.load_aux("instances", i) for i in range(0, SPEC.n_frames, 4)])
+    assert inst.dtype == np.uint16
+    ground_or_sky = np.isin(sem, [S.ROAD, S.SIDEWALK, S.TERRAIN, S.SKY])
+    assert (inst[ground_or_sky] == 0).all() and (inst[~ground_or_sky] > 0).all()
+    for i in np.unique(inst[inst > 0])[:20]:  # an object has one class
+        assert len(np.unique(sem[inst == i])) == 1
     rgb = seq.load_rgb(3)
     assert rgb.dtype == np.uint8 and rgb.std() > 20  # textured, not flat
 
