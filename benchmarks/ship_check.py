@@ -43,8 +43,8 @@ def _run(args: list[str]) -> None:
 
 def looks(models: dict[str, str]) -> dict:
     from avo_xai.data.builtin import ensure_builtin
-    from avo_xai.data.frames import FrameStack
     from avo_xai.data.kitti import KittiOdometry
+    from avo_xai.inference.frames import FrameStack
     from avo_xai.inference.recurrent import run_context
     from avo_xai.models.vonet import zoo
     from avo_xai.trust.input_dependence import probe_frames, summarise
