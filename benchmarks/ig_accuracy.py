@@ -1,22 +1,28 @@
-"""Accuracy per gradient evaluation: how many forward+backward passes of the pair each rule
-needs to get IG within 1 % and 0.5 % of a float64 reference, and what ``--tolerance 0.01`` spends.
+"""Accuracy per gradient evaluation: GL-50, the nested rule and the model's fitted placement
+side by side against float64 IG, every frame, with the evaluations each spends (the error
+estimate and the refinement of ``--tolerance`` included).
 
-    python benchmarks/ig_accuracy.py [--models avo,deepvo] [--json FILE] [--quick]
+    python benchmarks/ig_accuracy.py [--models avo,deepvo] [--json FILE] [--quick] [--ladder]
 
 For every model and frame (real KITTI 06 frames 20:26 and 40:46 from ../shared/data/kitti_mini,
 built-in 07 frames 100:110; ``--quick``: two frames of each), the reference is float64 IG of 400
 Gauss-Legendre points on a float64 copy of the model (the explained function of the engine: the
 pair with the recurrent state of the sequence held, target trans_norm, black baseline). Against
-it, relative L2 over both frames' maps of:
+it, relative L2 over both frames' maps of, in float32 through the engine's own path:
 
-- each captum rule (riemann left/right/middle/trapezoid, Gauss-Legendre) and the nested midpoint
-  rule at a ladder of point counts, in float32 through the engine's own path: the fewest
-  evaluations that reach 1 % and 0.5 % (on every other frame, the search being costly);
-- the engine with ``--tolerance 0.01`` (the nested rule refined level by level): the evaluations
-  it spent, its true error and its own estimate, on every frame.
+- ``gl50``: captum's Gauss-Legendre with 50 points (the default without a tolerance);
+- ``nested``: ``--tolerance 0.01 --rule nested`` (levels 4, 12, 36, 108, ...);
+- ``fitted``: ``--tolerance 0.01 --rule fitted``, the placement fitted once per model on
+  built-in 07 frames :data:`FIT_FRAMES` (none of them measured here), whose cost is reported
+  once per model, as RiemannOpt's fit of its points is;
 
-Also called from ``benchmarks/ig_bench.py --accuracy``. Prints a table and writes JSON
-(default benchmarks/results/ig_accuracy.json; none with --quick unless --json is given).
+each with the evaluations it spent, its true error and (for the tolerances) its own estimate.
+``--ladder``: also, on every other frame, the fewest evaluations of each captum rule and the
+nested rule that reach 1 % and 0.5 % (costly; the earlier results hold them).
+
+Also called from ``benchmarks/ig_bench.py --accuracy``. Prints a table and writes JSON (default
+benchmarks/results/ig_accuracy.json; none with --quick unless --json is given). Accuracy and
+evaluation counts do not depend on the machine's load; the seconds do.
 """
 
 from __future__ import annotations
@@ -38,6 +44,11 @@ RULES = ("riemann_left", "riemann_right", "riemann_middle", "riemann_trapezoid",
 LADDER = (4, 8, 12, 16, 20, 24, 28, 32, 36, 40, 48, 56, 64, 80, 96, 108, 128, 160, 200, 256, 324)
 TARGETS = (0.01, 0.005)
 REFERENCE_POINTS = 400
+TOLERANCE = 0.01
+#: the built-in 07 frames each model's placement is fitted on (evenly spaced over 20:260)
+FIT_FRAMES = (60, 140, 220)
+#: the target of item 1 of issue 37: evaluations a frame (mean), median and max true error
+GOAL = {"mean_evaluations": 36.0, "median_true_error": 0.01, "max_true_error": 0.015}
 
 
 def frame_sets(quick: bool) -> list[tuple[str, str, str, list[int]]]:
@@ -117,16 +128,45 @@ class Frame:
         attr = eng._pull_back(total, n, self.prev, self.cur, self.bp, self.bc, self.z).double().numpy()
         return float(np.linalg.norm(attr - self.exact) / np.linalg.norm(self.exact))
 
-    def tolerance_run(self, tol: float) -> dict:
+    def tolerance_run(self, tol: float, rule: str = "nested", placement=None) -> dict:
+        """The engine with ``--tolerance tol --rule rule`` (``placement``: the fitted rule's)."""
         from avo_xai.attribution.engine import AttributionSettings, SequenceExplainer
 
         eng = SequenceExplainer(self.engine.model, self.engine.ckpt,
-                                AttributionSettings(target="trans_norm", baseline="black", steps=4, tolerance=tol),
-                                name=self.engine.name)
+                                AttributionSettings(target="trans_norm", baseline="black", steps=4, tolerance=tol,
+                                                    rule=rule), name=self.engine.name)
+        if placement is not None:
+            eng.use_placement(placement)
+        t0 = time.perf_counter()
         fa = eng.attribute_frame(self.prev, self.cur, self.state, self.t)
         got = np.concatenate([fa.prev, fa.cur]).astype(np.float64)
-        return {"evaluations": fa.gradient_evaluations, "estimate": fa.quadrature_error,
-                "true_error": float(np.linalg.norm(got - self.exact) / np.linalg.norm(self.exact))}
+        return {"evaluations": fa.gradient_evaluations, "points": fa.steps, "estimate": fa.quadrature_error,
+                "true_error": float(np.linalg.norm(got - self.exact) / np.linalg.norm(self.exact)),
+                "seconds": round(time.perf_counter() - t0, 2)}
+
+    def fixed_run(self, rule: str, n: int) -> dict:
+        t0 = time.perf_counter()
+        err = self.error(rule, n)
+        return {"evaluations": n, "points": n, "estimate": float("nan"), "true_error": err,
+                "seconds": round(time.perf_counter() - t0, 2)}
+
+
+def fit_model_placement(spec: str, model, ckpt) -> tuple[object, dict]:
+    """The model's placement fitted on built-in 07 :data:`FIT_FRAMES`, and what the fit cost."""
+    from avo_xai.attribution.engine import AttributionSettings, SequenceExplainer
+    from avo_xai.data.builtin import ensure_builtin
+    from avo_xai.data.kitti import KittiOdometry
+    from avo_xai.inference.frames import FrameStack
+
+    seq = KittiOdometry(str(ensure_builtin(["07"], progress=False))).sequence("07")
+    stack = FrameStack.load(seq, range(0, max(FIT_FRAMES) + 1), tuple(model.input_size), progress=False)
+    eng = SequenceExplainer(model, ckpt, AttributionSettings(target="trans_norm", baseline="black", tolerance=TOLERANCE,
+                                                             rule="fitted"), name=spec)
+    t0 = time.perf_counter()
+    placement = eng.fit_placement(stack, list(FIT_FRAMES))
+    info = {"frames": list(FIT_FRAMES), "data": "built-in 07", "evaluations": eng._fit_charge,
+            "seconds": round(time.perf_counter() - t0, 1), "placement": placement.to_json()}
+    return placement, info
 
 
 def evaluations_to(frame: Frame, rule: str, targets=TARGETS) -> dict[float, int | None]:
@@ -149,6 +189,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--models", default="avo,deepvo")
     ap.add_argument("--quick", action="store_true", help="two frames of each set")
+    ap.add_argument("--ladder", action="store_true", help="also the fewest evaluations of each rule to 1 %% and 0.5 %%")
     ap.add_argument("--json", default=None)
     ap.add_argument("--threads", type=int, default=os.cpu_count())
     args = ap.parse_args(argv)
@@ -157,36 +198,48 @@ def main(argv=None) -> int:
     from avo_xai.inference.frames import FrameStack
     from avo_xai.inference.recurrent import run_context
     from avo_xai.models.registry import load_model
+    from avo_xai.results import machine_info
 
-    t_start = time.perf_counter()
-    rows, tol_rows = [], []
+    t_start, load_before = time.perf_counter(), os.getloadavg()
+    rows, frame_rows, fits = [], [], {}
     for spec in args.models.split(","):
         model, ckpt = load_model(spec)
+        placement, fits[spec] = fit_model_placement(spec, model, ckpt)
+        print(f"{spec}: placement fitted on built-in 07 frames {list(FIT_FRAMES)} ({fits[spec]['evaluations']} "
+              f"evaluations, once): error constant {placement.error_constant:g}, estimate factor "
+              f"{placement.estimate_factor:g}", flush=True)
         for label, root, seq_id, frames in frame_sets(args.quick):
             seq = KittiOdometry(root).sequence(seq_id)
             stack = FrameStack.load(seq, range(0, max(frames) + 1), tuple(model.input_size), progress=False)
             context = run_context(model, stack)
             for k, t in enumerate(frames):
                 frame = Frame(spec, model, ckpt, stack, context, t)
-                run = frame.tolerance_run(0.01)
-                tol_rows.append({"model": spec, "data": label, "frame": t, **run})
-                print(f"{spec} {label} {t}: --tolerance 0.01 spent {run['evaluations']} evaluations, true error "
-                      f"{100 * run['true_error']:.2f} %, estimated {100 * run['estimate']:.2f} %", flush=True)
-                if k % 2:
+                runs = {"gl50": frame.fixed_run("gausslegendre", 50),
+                        "nested": frame.tolerance_run(TOLERANCE, "nested"),
+                        "fitted": frame.tolerance_run(TOLERANCE, "fitted", placement)}
+                frame_rows.append({"model": spec, "data": label, "frame": t, **runs})
+                print(f"{spec} {label} {t}: " + "; ".join(
+                    f"{name} {r['evaluations']} evaluations, true error {100 * r['true_error']:.2f} %"
+                    + ("" if not np.isfinite(r["estimate"]) else f" (estimated {100 * r['estimate']:.2f} %)")
+                    for name, r in runs.items()), flush=True)
+                if not args.ladder or k % 2:
                     continue
                 for rule in RULES:
                     found = evaluations_to(frame, rule)
                     rows.append({"model": spec, "data": label, "frame": t, "rule": rule,
                                  "to_1pct": found[0.01], "to_0.5pct": found[0.005]})
                     print(f"    {rule:18s} to 1 %: {found[0.01]}, to 0.5 %: {found[0.005]}", flush=True)
-    summary = summarise(rows, tol_rows)
+    summary = summarise(rows, frame_rows)
     print_summary(summary)
     out = args.json or (None if args.quick else str(REPO / "benchmarks" / "results" / "ig_accuracy.json"))
     if out:
-        Path(out).write_text(json.dumps({"command": "python benchmarks/ig_accuracy.py " + " ".join(argv or sys.argv[1:]),
-                                         "cores": os.cpu_count(), "seconds": round(time.perf_counter() - t_start, 1),
-                                         "reference": f"float64 Gauss-Legendre, {REFERENCE_POINTS} points",
-                                         "summary": summary, "rules": rows, "tolerance_0.01": tol_rows}, indent=1))
+        Path(out).write_text(json.dumps({
+            "command": "python benchmarks/ig_accuracy.py " + " ".join(argv or sys.argv[1:]),
+            "machine": machine_info(), "load_average_before": [round(v, 2) for v in load_before],
+            "load_average_after": [round(v, 2) for v in os.getloadavg()],
+            "seconds": round(time.perf_counter() - t_start, 1),
+            "reference": f"float64 Gauss-Legendre, {REFERENCE_POINTS} points", "tolerance": TOLERANCE,
+            "goal": GOAL, "fits": fits, "summary": summary, "frames": frame_rows, "ladder": rows}, indent=1))
         print(f"wrote {out}")
     return 0
 
@@ -196,40 +249,49 @@ def _median(values):
     return float(np.median(v)) if v else None
 
 
-def summarise(rows, tol_rows) -> dict:
-    out = {"rules": {}, "tolerance_0.01": {}}
-    for model in dict.fromkeys(r["model"] for r in rows + tol_rows):
+def summarise(rows, frame_rows) -> dict:
+    out = {"ladder": {}, "rules": {}}
+    for model in dict.fromkeys(r["model"] for r in rows + frame_rows):
         for rule in RULES:
             sel = [r for r in rows if r["model"] == model and r["rule"] == rule]
             if sel:
-                out["rules"].setdefault(model, {})[rule] = {
+                out["ladder"].setdefault(model, {})[rule] = {
                     "median_to_1pct": _median([r["to_1pct"] for r in sel]),
                     "median_to_0.5pct": _median([r["to_0.5pct"] for r in sel]),
                     "frames_not_reached_1pct": sum(r["to_1pct"] is None for r in sel), "frames": len(sel)}
-        t = [r for r in tol_rows if r["model"] == model]
-        if t:
-            ratio = [r["estimate"] / r["true_error"] for r in t if r["true_error"] > 0 and np.isfinite(r["estimate"])]
-            out["tolerance_0.01"][model] = {
-                "mean_evaluations": float(np.mean([r["evaluations"] for r in t])),
-                "median_true_error": float(np.median([r["true_error"] for r in t])),
-                "max_true_error": float(np.max([r["true_error"] for r in t])),
-                "estimate_over_true": [float(np.min(ratio)), float(np.max(ratio))] if ratio else None,
-                "frames": len(t)}
+        t = [r for r in frame_rows if r["model"] == model]
+        for name in ("gl50", "nested", "fitted"):
+            runs = [r[name] for r in t]
+            if not runs:
+                continue
+            ratio = [r["estimate"] / r["true_error"] for r in runs if r["true_error"] > 0 and np.isfinite(r["estimate"])]
+            found = {"mean_evaluations": float(np.mean([r["evaluations"] for r in runs])),
+                     "median_true_error": float(np.median([r["true_error"] for r in runs])),
+                     "max_true_error": float(np.max([r["true_error"] for r in runs])),
+                     "estimate_over_true": [float(np.min(ratio)), float(np.max(ratio))] if ratio else None,
+                     "seconds_per_frame": float(np.mean([r["seconds"] for r in runs])), "frames": len(runs)}
+            found["meets_goal"] = bool(found["mean_evaluations"] <= GOAL["mean_evaluations"]
+                                       and found["median_true_error"] <= GOAL["median_true_error"]
+                                       and found["max_true_error"] <= GOAL["max_true_error"])
+            out["rules"].setdefault(model, {})[name] = found
     return out
 
 
 def print_summary(summary: dict) -> None:
-    print("\nevaluations to 1 % / 0.5 % of float64 IG (median over frames)")
+    if summary["ladder"]:
+        print("\nevaluations to 1 % / 0.5 % of float64 IG (median over frames)")
+        for model, rules in summary["ladder"].items():
+            for rule, r in rules.items():
+                miss = f" (1 % not reached on {r['frames_not_reached_1pct']} of {r['frames']})" \
+                    if r["frames_not_reached_1pct"] else ""
+                print(f"  {model:8s} {rule:18s} {r['median_to_1pct']} / {r['median_to_0.5pct']}{miss}")
+    print(f"\nagainst float64 IG ({REFERENCE_POINTS} Gauss-Legendre points), every frame; tolerance {TOLERANCE:g}")
+    print(f"  {'model':8s} {'rule':8s} {'evaluations':>11s} {'median':>8s} {'max':>8s}  estimate / true   goal")
     for model, rules in summary["rules"].items():
-        for rule, r in rules.items():
-            miss = f" (1 % not reached on {r['frames_not_reached_1pct']} of {r['frames']})" \
-                if r["frames_not_reached_1pct"] else ""
-            print(f"  {model:8s} {rule:18s} {r['median_to_1pct']} / {r['median_to_0.5pct']}{miss}")
-    print("--tolerance 0.01 (nested rule)")
-    for model, r in summary["tolerance_0.01"].items():
-        print(f"  {model:8s} {r['mean_evaluations']:.1f} evaluations a frame, true error median "
-              f"{100 * r['median_true_error']:.2f} %, max {100 * r['max_true_error']:.2f} %, estimate / true "
-              f"{r['estimate_over_true']}")
+        for name, r in rules.items():
+            ratio = "" if not r["estimate_over_true"] else f"{r['estimate_over_true'][0]:.2f}-{r['estimate_over_true'][1]:.2f}"
+            print(f"  {model:8s} {name:8s} {r['mean_evaluations']:11.1f} {100 * r['median_true_error']:7.2f}% "
+                  f"{100 * r['max_true_error']:7.2f}%  {ratio:16s} {'met' if r['meets_goal'] else 'not met'}")
 
 
 if __name__ == "__main__":

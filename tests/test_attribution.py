@@ -53,7 +53,8 @@ def test_completeness_shrinks_with_steps_and_is_small_at_enough_steps(tiny_check
 
 
 def test_tolerance_raises_steps_until_met(tiny_checkpoints, mini_stack):
-    engine = _engine(tiny_checkpoints["avo"], target="trans_norm", steps=4, tolerance=0.002, max_steps=512)
+    engine = _engine(tiny_checkpoints["avo"], target="trans_norm", steps=4, tolerance=0.002, max_steps=512,
+                     rule="nested")
     ctx = compute_context(engine.model, mini_stack)
     images = mini_stack.images(2, 4)
     fa = engine.attribute_frame(images[0:1], images[1:2], ctx.state_before(3), 3)
@@ -302,3 +303,6 @@ def test_completeness_warning_names_a_near_zero_output_gap():
     assert "ill-conditioned" not in converged_badly and "raise --steps" in converged_badly
     flat = completeness_warning("m", good + [frame(7, 0.826, 0.823, 0.002)], 0.05)
     assert "frame 7" in flat and "ill-conditioned" in flat and "0.003" in flat
+    with_tolerance = completeness_warning("m", good + [frame(9, 1.0, 0.7, 0.06)], 0.05, tolerance=0.01)
+    assert "lower --tolerance (now 0.01) or raise --max-steps" in with_tolerance
+    assert "pass --tolerance" not in with_tolerance

@@ -49,7 +49,7 @@ def test_the_generic_path_counts_each_forward_and_backward_of_every_round(kitti_
              # Gauss-Legendre doubling: 4 + 8 + 16 + 32, every round counted, not the last alone
              (AttributionSettings(steps=4, tolerance=1e-9, max_steps=32, rule="gausslegendre"), 60),
              # the nested rule's levels 4, 12, 36 reuse each other: 36 evaluations for 36 points
-             (AttributionSettings(steps=4, tolerance=1e-9, max_steps=40), 36)]
+             (AttributionSettings(steps=4, tolerance=1e-9, max_steps=40, rule="nested"), 36)]
     for settings, per_frame in cases:
         net.passes.clear()
         result = SequenceExplainer(model, card, settings, name="softplus").explain(stack, range(3, 5), progress=False)
@@ -147,7 +147,7 @@ def test_the_nested_rule_estimates_its_error_and_meets_a_tolerance(kitti_mini):
         assert fa.steps == n and fa.gradient_evaluations == n
         assert 0.5 <= fa.quadrature_error / err <= 2.0, (n, fa.quadrature_error, err)
     for tol in (0.02, 0.005):
-        fa, err = run(steps=4, tolerance=tol, max_steps=1000)
+        fa, err = run(steps=4, tolerance=tol, max_steps=1000, rule="nested")
         assert fa.quadrature_error <= tol and err <= tol, (tol, fa.steps, err)
     # the nested rule is no worse than Gauss-Legendre at the same count
     assert run(steps=36, rule="nested")[1] <= 1.5 * run(steps=36)[1]
@@ -168,10 +168,10 @@ def test_the_cache_key_changes_with_the_rule_and_its_points(tiny_checkpoints, ki
     def key(settings):
         return AttributionCache._model_key(SequenceExplainer(model, ckpt, settings, name="avo"), stack)
 
-    plain, tol = key(AttributionSettings(steps=4)), key(AttributionSettings(steps=4, tolerance=0.01))
+    plain, tol = key(AttributionSettings(steps=4)), key(AttributionSettings(steps=4, tolerance=0.01, rule="nested"))
     gl_tol = key(AttributionSettings(steps=4, tolerance=0.01, rule="gausslegendre"))
     assert len({plain, tol, gl_tol}) == 3
     assert key(AttributionSettings(steps=4, rule="gausslegendre")) == plain  # the default's keys stay
     original = quadrature.NestedMidpoint
     monkeypatch.setattr(quadrature, "NestedMidpoint", lambda: original(power=2.0))
-    assert key(AttributionSettings(steps=4, tolerance=0.01)) != tol  # other points, another key
+    assert key(AttributionSettings(steps=4, tolerance=0.01, rule="nested")) != tol  # other points, another key

@@ -194,7 +194,7 @@ def test_tolerance_bounds_the_quadrature_error(tiny_checkpoints, kitti_mini):
     ckpt = load_checkpoint(tiny_checkpoints["avo"])
     model = ckpt.build_model()
     st = FrameStack.load(KittiOdometry(kitti_mini).sequence("06"), range(4), tuple(ckpt.input_size), progress=False)
-    result = SequenceExplainer(model, ckpt, AttributionSettings(steps=2, tolerance=5e-3, max_steps=256)).explain(
+    result = SequenceExplainer(model, ckpt, AttributionSettings(steps=2, tolerance=5e-3, max_steps=256, rule="nested")).explain(
         st, range(2, 4), progress=False)
     for fa in result.frames:
         assert fa.steps > 4 and np.isfinite(fa.quadrature_error)

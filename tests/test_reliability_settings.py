@@ -39,9 +39,10 @@ def _stack(kitti_mini, size, n: int = 8) -> FrameStack:
 
 def test_max_steps_below_the_default_steps_is_fine_with_a_tolerance():
     """``--tolerance T --max-steps 36`` failed with "--max-steps 36 is below --steps 50", a --steps
-    nobody gave and that the nested rule of a tolerance does not use."""
+    nobody gave and that the rules of a tolerance (fitted, nested) do not use."""
     s = AttributionSettings(tolerance=0.01, max_steps=36)
-    assert s.resolved_rule == "nested" and s.max_steps == 36
+    assert s.resolved_rule == "fitted" and s.max_steps == 36
+    AttributionSettings(tolerance=0.01, max_steps=36, rule="nested")
     AttributionSettings(steps=500)  # without a tolerance max_steps is not used at all
     with pytest.raises(AvoXaiError, match="max_steps 36 is below steps 50, where the Gauss-Legendre"):
         AttributionSettings(tolerance=0.01, max_steps=36, rule="gausslegendre")  # there it is the start
@@ -53,7 +54,7 @@ def test_the_cli_takes_tolerance_with_a_small_max_steps(kitti_mini, tiny_checkpo
               tiny_checkpoints["avo"], "--tolerance", "0.5", "--max-steps", "36", "--out", tmp_path / "out")
     out, err = capsys.readouterr()
     assert rc == 0, err
-    assert "is below --steps" not in err and "nested midpoint rule" in out and "an estimate, not a bound" in out
+    assert "is below --steps" not in err and "the model's fitted placement" in out and "an estimate, not a bound" in out
     assert "(--tolerance; an estimate, not a bound)" in (tmp_path / "out" / "report.html").read_text()
 
 
@@ -79,7 +80,8 @@ def test_the_settings_and_the_help_call_the_tolerance_an_estimate(capsys):
     doc = " ".join(AttributionSettings.__doc__.split())
     assert "an *estimate*" in doc and "An estimate is not a bound" in doc
     # the nested rule does not double the steps or wait for completeness; Gauss-Legendre does
-    assert "the nested rule (the default with a tolerance) goes up its levels of 4, 12, 36" in doc
+    assert "The fitted placement (the default with a tolerance" in doc
+    assert "The nested rule goes up its levels of 4, 12, 36" in doc
     assert "Gauss-Legendre starts at ``steps`` and doubles them until both the completeness error" in doc
     assert _options.TOLERANCE_SAFETY_BOUND == TOLERANCE_SAFETY_BOUND  # the help's copy, without torch
     assert _run("saliency", "--help") == 0
@@ -96,8 +98,10 @@ def _comp(q, completeness=0.001):
 def test_the_summary_names_the_rule_that_ran():
     from avo_xai.cli.saliency_cmd import tolerance_sentence
 
-    nested = tolerance_sentence(_comp([0.004, 0.008]), AttributionSettings(tolerance=0.01))
+    nested = tolerance_sentence(_comp([0.004, 0.008]), AttributionSettings(tolerance=0.01, rule="nested"))
     assert "nested midpoint rule" in nested and "estimate" in nested and "Gauss-Legendre" not in nested
+    fitted = tolerance_sentence(_comp([0.004, 0.008]), AttributionSettings(tolerance=0.01))  # the default
+    assert "the model's fitted placement" in fitted and "Gauss-Legendre" not in fitted and "completeness" not in fitted
     gl = tolerance_sentence(_comp([0.004, 0.008]), AttributionSettings(tolerance=0.01, rule="gausslegendre"))
     assert "Gauss-Legendre" in gl and "nested" not in gl and "completeness too" in gl
     # the factor is part of the comparison the sentence reports
@@ -151,7 +155,7 @@ def _relu_case(kitti_mini, seed: int):
     exact = net.exact_ig(torch.cat([prev, cur], 1)[0] - 0.5, torch.full((6, 8, 24), -0.5))  # black baseline
 
     def run(**settings):
-        s = AttributionSettings(target="tz", baseline="black", internal_batch=128, **settings)
+        s = AttributionSettings(target="tz", baseline="black", internal_batch=128, **{"rule": "nested", **settings})
         fa = SequenceExplainer(model, card, s, name="relu").attribute_frame(prev, cur, None, 3)
         got = np.concatenate([fa.prev, fa.cur]).astype(np.float64)
         return fa, float(np.linalg.norm(got - exact) / np.linalg.norm(exact))

@@ -167,7 +167,7 @@ def test_tolerance_not_reached_is_said(kitti_mini, tiny_checkpoints, tmp_path, c
     out = capsys.readouterr().out
     assert "NOT reached on 2 of 2 frames" in out and "bounded the estimated error" not in out
     assert _run("saliency", "--seq", "06", "--frames", "3:5", "--kitti-root", kitti_mini, "--models",
-                tiny_checkpoints["avo"], "--steps", "4", "--tolerance", "0.5", "--max-steps", "4",
+                tiny_checkpoints["avo"], "--steps", "4", "--tolerance", "0.5", "--max-steps", "4", "--rule", "nested",
                 "--out", tmp_path / "b") == 0
     out = capsys.readouterr().out
     assert "could not be estimated on 2" in out and "worst nan" not in out

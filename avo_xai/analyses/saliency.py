@@ -191,7 +191,8 @@ def run_saliency(models: dict[str, tuple[VOModel, object]], sequence: KittiSeque
         proto.context_seconds = plans[name].seconds
         proto.extras = extras[name]
         results[name] = proto
-        message = (completeness_warning(name, [_scalars(f) for f in proto.frames], settings.warn_above)
+        message = (completeness_warning(name, [_scalars(f) for f in proto.frames], settings.warn_above,
+                                        tolerance=settings.tolerance)
                    if proto.method == "ig" else None)
         if message:
             warnings.warn(message, stacklevel=2)

@@ -346,7 +346,7 @@ def run_scenarios(models: dict[str, tuple[Any, Any]], sequence, scenarios: list[
                     merged.seconds += r.seconds
         for w in {str(w.message): w for w in caught if "completeness" not in str(w.message)}.values():
             warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
-        message = completeness_warning(name, merged.frames, settings.warn_above)
+        message = completeness_warning(name, merged.frames, settings.warn_above, tolerance=settings.tolerance)
         if message:
             warnings.warn(message, stacklevel=2)
         results[name] = merged

@@ -81,7 +81,8 @@ class AttributionCache:
             # the loss target reads it, and a model's card may take it from a file of its own
             "target_cov": _array_hash(getattr(engine.ckpt, "target_cov", None)),
         }
-        rule = rule_identity(getattr(s, "resolved_rule", "gausslegendre"))
+        named = getattr(engine, "rule_identity", None)  # a fitted placement's digest comes from the engine
+        rule = named() if callable(named) else rule_identity(getattr(s, "resolved_rule", "gausslegendre"))
         if rule is not None:  # the rule and its points (the default rule's keys predate the choice)
             ident["rule"] = rule
         return hashlib.sha256(json.dumps(ident, sort_keys=True).encode()).hexdigest()[:24]

@@ -19,6 +19,7 @@ import time
 import warnings
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -42,7 +43,17 @@ from avo_xai.attribution.explained import (
     step_bytes,
     steps_per_batch,
 )
-from avo_xai.attribution.quadrature import RULES, rule_for
+from avo_xai.attribution.placement import (
+    FittedPlacement,
+    PlacementStore,
+    ProfileAccumulator,
+    fit_frames,
+    fit_nodes,
+    fit_placement,
+    placement_key,
+    weights_digest,
+)
+from avo_xai.attribution.quadrature import RULES, rule_for, rule_identity
 from avo_xai.attribution.methods import (
     FrameProblem,
     IntegratedGradientsMethod,
@@ -77,15 +88,21 @@ class AttributionSettings:
 
     ``tolerance`` refines IG until an *estimate* of the relative L2 error of the maps, times
     ``tolerance_safety``, is at most this, or the next refinement would pass ``max_steps``. What
-    is estimated depends on the rule that runs (:attr:`resolved_rule`): the nested rule (the
-    default with a tolerance) goes up its levels of 4, 12, 36, ... points and estimates the
-    error of a level from its difference to the level below (``|I_k - I_(k-1)| / sqrt(10)``);
-    completeness is reported, not iterated on. Gauss-Legendre starts at ``steps`` and doubles
-    them until both the completeness error and the difference to the result of half the steps
-    are within it. An estimate is not a bound: the true error can exceed it, and
-    ``tolerance_safety`` above 1 (the estimate multiplied by it before the comparison) buys
-    margin at the price of more steps (:data:`TOLERANCE_SAFETY_BOUND` made it a bound in the
-    cases measured from the black baseline). Without a tolerance ``max_steps`` is not used."""
+    is estimated depends on the rule that runs (:attr:`resolved_rule`). The fitted placement
+    (the default with a tolerance; :mod:`~avo_xai.attribution.placement`: fitted once per
+    checkpoint, target, baseline and input size on a few frames and kept beside the attribution
+    cache) starts at the points its error constant says the tolerance needs and refines the cells
+    where this frame's estimate is largest; without a tolerance it takes ``steps`` points
+    (rounded up to a multiple of 3). Its estimate costs no evaluations; the fit's do, and are
+    counted on the first frame computed after it. The nested rule goes up its levels of 4, 12,
+    36, ... points and estimates the error of a level from its difference to the level below
+    (``|I_k - I_(k-1)| / sqrt(10)``). Both report completeness, not iterate on it.
+    Gauss-Legendre starts at ``steps`` and doubles them until both the completeness error and the
+    difference to the result of half the steps are within it. An estimate is not a bound: the
+    true error can exceed it, and ``tolerance_safety`` above 1 (the estimate multiplied by it
+    before the comparison) buys margin at the price of more steps (:data:`TOLERANCE_SAFETY_BOUND`
+    made the nested rule's a bound in the cases measured from the black baseline). Without a
+    tolerance ``max_steps`` is not used."""
 
     target: str | Callable = "trans_norm"
     baseline: str | Callable | torch.Tensor = "black"
@@ -98,7 +115,8 @@ class AttributionSettings:
     # channels_last, and slow to compile cold: see the README's performance section)
     seed: int = 0
     rule: str = "auto"  # gausslegendre, nested (attribution.quadrature: levels that reuse every evaluation
-    # and estimate their error), or auto: nested with a tolerance, Gauss-Legendre without
+    # and estimate their error), fitted (attribution.placement: the model's fitted placement), or auto:
+    # fitted with a tolerance, Gauss-Legendre without
     tolerance_safety: float = 1.0  # the error estimate is multiplied by this before it is compared
 
     def __post_init__(self) -> None:
@@ -128,10 +146,12 @@ class AttributionSettings:
 
     @property
     def resolved_rule(self) -> str:
-        """The rule IG integrates with: ``rule``, where ``auto`` is nested with a tolerance."""
+        """The rule IG integrates with: ``rule``, where ``auto`` is the fitted placement with a
+        tolerance (benchmarks/ig_accuracy.py: fewer evaluations than the nested rule for the same
+        true error on both shipped models) and Gauss-Legendre without."""
         if self.rule != "auto":
             return self.rule
-        return "nested" if self.tolerance is not None else "gausslegendre"
+        return "fitted" if self.tolerance is not None else "gausslegendre"
 
     @property
     def baseline_name(self) -> str | None:
@@ -174,6 +194,8 @@ class SequenceExplainer:
         self.labels = labels
         self.is_ig = isinstance(self.method, IntegratedGradientsMethod)
         self._extras: dict = {}
+        self.placement: FittedPlacement | None = None  # the fitted rule's, once loaded or fitted
+        self._fit_charge = 0  # evaluations of a fit not yet counted on a frame
         step = frozen_step(self.model) if self.is_ig else None
         self.fast = step is not None
         self.compiled = False
@@ -209,6 +231,81 @@ class SequenceExplainer:
         """The pair in the network's input space and its stem output (the frozen path)."""
         pair = torch.cat([self.model.preprocess(prev), self.model.preprocess(cur)], dim=1)
         return pair, self.step.stem_output(pair)
+
+    # -- the fitted placement --------------------------------------------------------------------
+    @property
+    def uses_placement(self) -> bool:
+        """Whether IG integrates by the model's fitted placement (``rule="fitted"``)."""
+        return self.is_ig and self.settings.resolved_rule == "fitted"
+
+    def rule_identity(self) -> str | None:
+        """What the cache key records of the rule (the fitted placement's digest where it runs)."""
+        if self.uses_placement:
+            return "fitted-placement(not fitted)" if self.placement is None else self.placement.name
+        return rule_identity(self.settings.resolved_rule)
+
+    def placement_key(self) -> dict | None:
+        """What the fitted placement is kept under, or None where the model or settings cannot be
+        told apart (no checkpoint hash, unnamed target or baseline: fitted for this engine only)."""
+        s = self.settings
+        if not self.ckpt.sha256 or s.target_name is None or s.baseline_name is None:
+            return None
+        return placement_key(self.ckpt.sha256, s.target_name, s.baseline_name, self.model.input_size,
+                             weights_digest(self.model))
+
+    def use_placement(self, placement: FittedPlacement) -> None:
+        """Integrate by ``placement`` (e.g. one fitted on other frames)."""
+        self.placement = placement
+
+    def prepare_placement(self, stack: FrameStack, frames: range, context: RecurrentContext | None = None,
+                          T_star: dict[int, torch.Tensor] | None = None, cache=None,
+                          store: PlacementStore | None = None) -> FittedPlacement:
+        """The model's fitted placement: kept beside ``cache`` (or in ``store``; default: the
+        user's cache folder), else fitted on frames evenly spaced over ``frames`` and kept."""
+        if self.placement is not None:
+            return self.placement
+        key = self.placement_key()
+        if key is None:
+            self.placement = self.fit_placement(stack, fit_frames(frames), context, T_star)
+            return self.placement
+        if store is None:
+            root = getattr(cache, "root", None)
+            store = PlacementStore(None if root is None else Path(root) / "placements")
+        with store.locked(key):
+            found = store.get(key)
+            if found is None:
+                found = self.fit_placement(stack, fit_frames(frames), context, T_star, key)
+                store.put(found)
+        self.placement = found
+        return found
+
+    def fit_placement(self, stack: FrameStack, frames: list[int], context: RecurrentContext | None = None,
+                      T_star: dict[int, torch.Tensor] | None = None, key: dict | None = None) -> FittedPlacement:
+        """Fit a placement on ``frames`` of ``stack`` (:func:`~avo_xai.attribution.placement.fit_placement`);
+        its evaluations are counted on the next frame this engine computes."""
+        context = context or self.context(stack)
+        profiles = []
+        with retained_heap():
+            for t in frames:
+                prev, cur = self._inputs(stack, t)
+                reference = context.reference_before(t)
+                t_star = None if T_star is None else T_star[t].to(self.device)
+                prepared = self._prepare(prev, cur, state_to(context.state_before(t), self.device), t, t_star,
+                                         None if reference is None else reference.to(self.device),
+                                         self.pair_baselines(stack, t))
+                profiles.append(self._profile(prepared, t))
+        return fit_placement(profiles, key or self.placement_key())
+
+    def _profile(self, prepared, frame: int):
+        """The fit's samples of one frame's integrand (:class:`~avo_xai.attribution.placement.ProfileAccumulator`)."""
+        acc = ProfileAccumulator(frame)
+        alphas, _ = fit_nodes()
+        batch = self.settings.internal_batch or self.auto_batch
+        for k in range(0, len(alphas), batch):
+            rows = self._row_gradients(prepared, alphas[k:k + batch])
+            acc.add(self._pull_back_rows(rows, prepared).double().cpu().numpy())
+        self._fit_charge += len(alphas)
+        return acc.profile()
 
     # -- both paths ------------------------------------------------------------------------------
     def function(self, state, T_star=None, reference=None) -> ExplainedFunction:
@@ -365,10 +462,9 @@ class SequenceExplainer:
         result.seconds = time.perf_counter() - t0
         return result
 
-    def _attribute_frame(self, prev, cur, state, frame, T_star, steps, reference, baselines) -> FrameAttribution:
-        s = self.settings
-        steps = steps or s.steps
-        t0 = time.perf_counter()
+    def _prepare(self, prev, cur, state, frame, T_star, reference, baselines) -> dict:
+        """What every rule integrates of one frame: inputs, baselines, F at both ends and, on the
+        frozen path, the stem outputs."""
         bp, bc = baselines if baselines is not None else self._baselines(prev, cur, frame)
         fn = None
         if self.fast:
@@ -379,6 +475,81 @@ class SequenceExplainer:
             fn = self.function(state, T_star, reference)
             f_x, f_b = fn.value(prev, cur), fn.value(bp, bc)
             z = None
+        return {"prev": prev, "cur": cur, "bp": bp, "bc": bc, "fn": fn, "f_x": f_x, "f_b": f_b, "T_star": T_star,
+                "state": state, "z": z}
+
+    def _row_gradients(self, p: dict, alphas) -> torch.Tensor:
+        """grad F at ``b + alphas_i (x - b)``, one row a point: in the stem's output space on the
+        frozen path ((B, h, w, C)), w.r.t. both images (B, 6, H, W) on the generic one."""
+        if self.fast:
+            z_x, z_b = p["z"][0], p["z"][1]
+            a = torch.as_tensor(alphas, dtype=z_x.dtype, device=z_x.device).view(-1, 1, 1, 1)
+            zz = (z_b + a * (z_x - z_b)).requires_grad_(True)
+            rows = len(a)
+            h, c = (t.expand(rows, *t.shape[1:]).contiguous() for t in p["state"])
+            t_star = None if p["T_star"] is None else p["T_star"].expand(rows, *p["T_star"].shape[1:])
+            (grad,) = torch.autograd.grad(self._forward(zz, h, c, t_star).sum(), zz)
+            return grad
+        prev, cur, bp, bc = p["prev"], p["cur"], p["bp"], p["bc"]
+        a = torch.as_tensor(alphas, dtype=prev.dtype, device=prev.device).view(-1, 1, 1, 1)
+        q_prev = (bp + a * (prev - bp)).requires_grad_(True)
+        q_cur = (bc + a * (cur - bc)).requires_grad_(True)
+        return torch.cat(torch.autograd.grad(p["fn"](q_prev, q_cur).sum(), (q_prev, q_cur)), dim=1)
+
+    def _pull_back_rows(self, rows: torch.Tensor, p: dict) -> torch.Tensor:
+        """Attribution maps (B, 6, H, W) of gradients (or weighted sums of them) from :meth:`_row_gradients`."""
+        if self.fast:
+            pair, base = p["z"][2], p["z"][3]
+            return (pair - base) * self.step.stem_input_gradient(rows, (len(rows), *pair.shape[1:]))
+        return torch.cat([p["prev"] - p["bp"], p["cur"] - p["bc"]], dim=1) * rows
+
+    def _attribute_fitted(self, p: dict, frame: int, steps: int, t0: float) -> FrameAttribution:
+        """IG by the model's fitted placement (:meth:`FittedPlacement.integrate
+        <avo_xai.attribution.placement.FittedPlacement.integrate>`); a placement not yet loaded is
+        fitted on this frame."""
+        s = self.settings
+        if self.placement is None:
+            self.placement = fit_placement([self._profile(p, frame)], self.placement_key())
+        batch = s.internal_batch or self.auto_batch
+
+        def evaluate(alphas, weights, groups, n_groups):
+            sums = [None] * n_groups
+            for k in range(0, len(alphas), batch):
+                rows = self._row_gradients(p, alphas[k:k + batch])
+                w = torch.as_tensor(weights[k:k + batch], dtype=rows.dtype, device=rows.device)
+                rows = w.view(-1, *[1] * (rows.dim() - 1)) * rows
+                part = groups[k:k + batch]
+                for g in np.unique(part):
+                    block = rows[torch.as_tensor(part == g, device=rows.device)].sum(0, keepdim=True)
+                    sums[g] = block if sums[g] is None else sums[g] + block
+            return sums
+
+        def norm(x) -> float:
+            return float(torch.linalg.vector_norm(self._pull_back_rows(x, p).double()))
+
+        total, estimate, points = self.placement.integrate(
+            evaluate, norm, tolerance=s.tolerance, safety=s.tolerance_safety, max_steps=s.max_steps,
+            cells=None if s.tolerance is not None else max(1, -(-steps // 3)))
+        attr = self._pull_back_rows(total, p)[0].detach().cpu()
+        evaluations, self._fit_charge = points + self._fit_charge, 0
+        result = FrameAttribution(frame=frame, prev=attr[:3].numpy().astype(np.float32),
+                                  cur=attr[3:].numpy().astype(np.float32), f_input=p["f_x"], f_baseline=p["f_b"],
+                                  delta=float(attr.double().sum()) - (p["f_x"] - p["f_b"]), steps=points,
+                                  quadrature_error=estimate, gradient_evaluations=evaluations)
+        if not (np.isfinite(result.prev).all() and np.isfinite(result.cur).all()):
+            raise NumericalError(f"{self.name}: attribution of frame {frame} holds NaN; try another --baseline or "
+                                 "target")
+        result.seconds = time.perf_counter() - t0
+        return result
+
+    def _attribute_frame(self, prev, cur, state, frame, T_star, steps, reference, baselines) -> FrameAttribution:
+        s = self.settings
+        steps = steps or s.steps
+        t0 = time.perf_counter()
+        p = self._prepare(prev, cur, state, frame, T_star, reference, baselines)
+        bp, bc, fn, f_x, f_b, z = p["bp"], p["bc"], p["fn"], p["f_x"], p["f_b"], p["z"]
+        if s.resolved_rule == "fitted":
+            return self._attribute_fitted(p, frame, steps, t0)
         if s.resolved_rule == "nested":
             return self._attribute_nested(prev, cur, bp, bc, fn, f_x, f_b, T_star, state, frame, z, t0)
         previous, evaluations = None, 0
@@ -422,7 +593,8 @@ class SequenceExplainer:
         result.frames.extend(self.explain_iter(stack, frames, context, T_star, cache, progress))
         result.seconds = time.perf_counter() - t0
         result.extras = dict(self._extras)
-        message = completeness_warning(self.name, result.frames, s.warn_above, what=self.method_name)
+        message = completeness_warning(self.name, result.frames, s.warn_above, what=self.method_name,
+                                       tolerance=s.tolerance if self.method_name == "ig" else None)
         if message:
             warnings.warn(message, stacklevel=2)
         return result
@@ -447,6 +619,8 @@ class SequenceExplainer:
         caller that writes them out holds one frame's maps at a time (long runs, shards)."""
         self._check_range(stack, frames, context, T_star)
         context = context or self.context(stack)
+        if self.uses_placement:  # before the cache is asked: its key holds the placement's digest
+            self.prepare_placement(stack, frames, context, T_star, cache)
         with retained_heap():  # across frames too: each frame's first steps would fault again
             for t in tqdm(frames, desc=f"IG {self.name} seq {stack.sequence.seq}", unit="frame",
                           disable=not progress, leave=False):

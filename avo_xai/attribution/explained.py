@@ -193,18 +193,22 @@ def check_frames(stack, frames: range, context=None, input_size: Sequence[int] |
                           "choose another --target")
 
 
-def completeness_warning(name: str, frames: Sequence, warn_above: float, what: str = "IG") -> str | None:
+def completeness_warning(name: str, frames: Sequence, warn_above: float, what: str = "IG",
+                         tolerance: float | None = None) -> str | None:
     """The warning for frames (with ``completeness``, ``f_input``, ``f_baseline``) whose
     completeness exceeds ``warn_above``, or None. Where F(x) - F(baseline) is near zero the
     relative error is ill-conditioned and more steps will not fix it; the message says so
-    rather than send the user after a step count."""
+    rather than send the user after a step count. ``tolerance``: the run's ``--tolerance``
+    (the fix is then a smaller one or more ``--max-steps``, not ``--tolerance`` itself)."""
     bad = [f for f in frames if f.completeness > warn_above]
     if not bad:
         return None
     worst = max(bad, key=lambda f: f.completeness)
     gap = worst.f_input - worst.f_baseline
     typical = float(np.median([abs(f.f_input - f.f_baseline) for f in frames]))
+    fix = ("raise --steps or pass --tolerance" if tolerance is None
+           else f"lower --tolerance (now {tolerance:g}) or raise --max-steps")
     flat = (f" there the baseline barely changes the output (F(x) - F(baseline) = {gap:.2g}, against a median "
             f"of {typical:.2g}), so the relative error is ill-conditioned;" if abs(gap) < 0.1 * typical else "")
     return (f"{name}: {what} completeness above {warn_above:.0%} on {len(bad)} of {len(frames)} frames (worst "
-            f"{worst.completeness:.1%} at frame {worst.frame});{flat} raise --steps or pass --tolerance")
+            f"{worst.completeness:.1%} at frame {worst.frame});{flat} {fix}")

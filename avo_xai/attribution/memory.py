@@ -18,8 +18,12 @@ goes to zeros in both cases, which such a model reads as "no step before"; a ``t
 ignores it gives it zero attribution. A model without a state (context ``none``) has no memory:
 its memory share is 0 by definition.
 
-Every model goes through its own ``preprocess`` / ``step`` / ``to_xi`` (the generic route, the
-project's networks included); attributions are w.r.t. images in [0, 1] and the raw state.
+A model that offers a frozen step (the ``frozen_step`` capability: avo-xai's own networks, which
+keep no reference) is integrated on it, as the saliency engine is (:class:`FrozenJointPath`):
+BatchNorm folded, channels_last, the pair's path taken after the affine first convolution, the
+LSTM cells without weight gradients; the same values to float32 rounding. Every other model
+goes through its own ``preprocess`` / ``step`` / ``to_xi`` (the generic route). Attributions
+are w.r.t. images in [0, 1] and the raw state either way.
 """
 
 from __future__ import annotations
@@ -47,10 +51,12 @@ from avo_xai.attribution.explained import (
     step_bytes,
     steps_per_batch,
 )
+from avo_xai.attribution.quadrature import gauss_legendre
 from avo_xai.attribution.targets import resolve_target, target_name
 from avo_xai.errors import AvoXaiError, NumericalError, ResultError
 from avo_xai.inference.frames import FrameStack
 from avo_xai.inference.recurrent import RecurrentContext, run_context
+from avo_xai.models.capabilities import frozen_step
 from avo_xai.models.protocol import State, VOModel, device_of, state_tensors, state_to
 
 STATE_BASELINES = ("zero", "start")
@@ -240,6 +246,70 @@ def state_baseline(model: VOModel, kind: str, state: State, pair: torch.Tensor,
     return tuple(b.detach().to(x) for b, x in zip(base, tensors))
 
 
+class FrozenJointPath:
+    """Joint IG over K consecutive pairs and the state before the first of them on a model's
+    frozen step (:mod:`avo_xai.models.vonet.frozen`): F is the target of the last step's xi,
+    the pairs stepped in turn from the state. Each pair's straight path in input space is a
+    straight path after the affine first convolution, so it is integrated there and the summed
+    gradient pulled back to the pair once; the state is integrated as it is. The rule is
+    captum's Gauss-Legendre, as on the generic route.
+
+    ``step``: the model's frozen step; ``target``: a resolved target ``(xi, T_star) -> (B,)``."""
+
+    def __init__(self, step, target: Callable) -> None:
+        self.step = step
+        self.target = target
+
+    @staticmethod
+    def available(model, reference) -> bool:
+        """Whether ``model`` has a frozen step this path can use (and no reference to integrate)."""
+        return reference is None and callable(getattr(model, "frozen_step", None))
+
+    def bytes_per_step(self, size: tuple[int, int], pairs: int, device) -> int:
+        return pairs * self.step.bytes_per_sample(size, device)
+
+    def _f(self, zs, h, c, t_star):
+        out = None
+        for z in zs:
+            out, h, c = self.step.lstm_cells(self.step.features_from_stem(z), h, c)
+        rows = len(zs[0])
+        return self.target(self.step.decode(out), None if t_star is None else t_star.expand(rows, *t_star.shape[1:]))
+
+    def stem(self, model, prev: torch.Tensor, cur: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The pair (1, 6, H, W) in the network's input space and its stem output."""
+        pair = torch.cat([model.preprocess(prev), model.preprocess(cur)], dim=1)
+        return pair, self.step.stem_output(pair)
+
+    def value(self, zs, state, t_star=None) -> float:
+        """F at one point: stem outputs of the pairs (oldest first) and the state before them."""
+        with torch.no_grad():
+            return float(self._f(zs, state[0], state[1], t_star)[0])
+
+    def attribute(self, pairs, base_pairs, zs, base_zs, state, base_state, t_star, steps: int,
+                  batch: int) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+        """The attributions (float64, on the CPU) of every pair (1, 6, H, W), oldest first, and of
+        each state tensor, from the baselines: ``pairs`` in the network's input space, ``zs``
+        their stem outputs."""
+        alphas, weights = gauss_legendre(steps)
+        grad_z = [torch.zeros_like(z) for z in zs]
+        grad_s = [torch.zeros_like(s) for s in state]
+        for k in range(0, steps, batch):
+            def column(v, like):
+                return torch.as_tensor(v, dtype=like.dtype, device=like.device).view(-1, *[1] * (like.dim() - 1))
+
+            a = alphas[k:k + batch]
+            zz = [(zb + column(a, z) * (z - zb)).requires_grad_(True) for z, zb in zip(zs, base_zs)]
+            ss = [(sb + column(a, s) * (s - sb)).requires_grad_(True) for s, sb in zip(state, base_state)]
+            grads = torch.autograd.grad(self._f(zz, ss[0], ss[1], t_star).sum(), zz + ss)
+            w = weights[k:k + batch]
+            for total, g in zip(grad_z + grad_s, grads):
+                total += (column(w, g) * g).sum(0, keepdim=True)
+        pair_attrs = [((p - pb) * self.step.stem_input_gradient(g, p.shape)).detach().double().cpu()
+                      for p, pb, g in zip(pairs, base_pairs, grad_z)]
+        state_attrs = [((s - sb) * g).detach().double().cpu() for s, sb, g in zip(state, base_state, grad_s)]
+        return pair_attrs, state_attrs
+
+
 class MemoryAttribution:
     """Integrated gradients of frame t over the pair and the recurrent state together.
 
@@ -250,11 +320,13 @@ class MemoryAttribution:
     ``initial_state``). ``baseline``: what :class:`~avo_xai.attribution.engine.AttributionSettings`
     takes (a name, a motion baseline, a tensor or a callable ``(image, seed) -> image``; images
     in [0, 1]). ``internal_batch``: IG steps per forward (None: as many as fit the memory budget).
+    ``frozen``: integrate on the model's frozen step where it offers one (the default), or always
+    on the generic route (False: what the frozen path is checked and timed against).
     """
 
     def __init__(self, model: VOModel, checkpoint_or_card, target: str | Callable = "trans_norm", steps: int = 50,
                  state_baseline: str = "zero", baseline="black", internal_batch: int | None = None, seed: int = 0,
-                 name: str | None = None) -> None:
+                 name: str | None = None, frozen: bool = True) -> None:
         if state_baseline not in STATE_BASELINES:
             raise AvoXaiError(f"unknown state baseline {state_baseline!r}; choose one of {', '.join(STATE_BASELINES)}")
         if int(steps) < 1:
@@ -273,6 +345,8 @@ class MemoryAttribution:
         self.device = device_of(self.model)
         self.dtype = _dtype_of(self.model)
         self._auto_batch: int | None = None
+        self.frozen = bool(frozen)
+        self._path: FrozenJointPath | None = None
 
     # -- baselines ---------------------------------------------------------------------------------
     def _image_baselines(self, stack: FrameStack, t: int, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -301,6 +375,8 @@ class MemoryAttribution:
         """Joint IG of one frame: images and baselines (1, 3, H, W) in [0, 1], the state before
         the step (batch of one, or None) and the reference (1, d) or None."""
         t0 = time.perf_counter()
+        if self.frozen and FrozenJointPath.available(self.model, reference):
+            return self._attribute_frozen(prev, cur, base_prev, base_cur, state, frame, T_star, t0)
         pair = torch.cat([self.model.preprocess(prev), self.model.preprocess(cur)], dim=1)
         fn = ExplainedFunction(self.model, self.target, state=state, reference=reference, t_star=T_star, anchor=True)
         memory = fn.memory()
@@ -322,6 +398,33 @@ class MemoryAttribution:
                            pair_sum=float(attrs[0].sum() + attrs[1].sum()), memory_sum=float(sum(parts)),
                            steps=self.steps, seconds=time.perf_counter() - t0, memory_parts=parts,
                            prev_map=attrs[0][0].float().numpy(), cur_map=attrs[1][0].float().numpy())
+
+    def frozen_path(self) -> FrozenJointPath:
+        """The joint path on the model's frozen step (made once)."""
+        if self._path is None:
+            self._path = FrozenJointPath(frozen_step(self.model), self.target)
+        return self._path
+
+    def _attribute_frozen(self, prev, cur, base_prev, base_cur, state, frame, T_star, t0) -> MemoryFrame:
+        path = self.frozen_path()
+        (pair, z), (base, z_b) = path.stem(self.model, prev, cur), path.stem(self.model, base_prev, base_cur)
+        memory = tuple(x.detach() for x in state_tensors(state))
+        base_memory = self._state_baseline(state, pair)
+        f_x, f_b = path.value([z], memory, T_star), path.value([z_b], base_memory, T_star)
+        f_m, f_p = path.value([z], base_memory, T_star), path.value([z_b], memory, T_star)
+        if self._auto_batch is None:
+            self._auto_batch = steps_per_batch(path.bytes_per_step(tuple(prev.shape[-2:]), 1, self.device), self.device,
+                                               self.internal_batch)
+        (attr,), parts_t = path.attribute([pair], [base], [z], [z_b], memory, base_memory, T_star, self.steps,
+                                          self._auto_batch)
+        if not (torch.isfinite(attr).all() and all(torch.isfinite(a).all() for a in parts_t)):
+            raise NumericalError(f"{self.name}: memory attribution of frame {frame} holds NaN; try another "
+                                 "baseline or target")
+        parts = tuple(float(a.sum()) for a in parts_t)
+        return MemoryFrame(frame=frame, f_input=f_x, f_baseline=f_b, f_memoryless=f_m, f_pairless=f_p,
+                           pair_sum=float(attr[:, :3].sum() + attr[:, 3:].sum()), memory_sum=float(sum(parts)),
+                           steps=self.steps, seconds=time.perf_counter() - t0, memory_parts=parts,
+                           prev_map=attr[0, :3].float().numpy(), cur_map=attr[0, 3:].float().numpy())
 
     # -- a frame range -----------------------------------------------------------------------------
     def explain(self, stack: FrameStack, frames: range, context: RecurrentContext | None = None,

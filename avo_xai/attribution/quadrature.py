@@ -29,8 +29,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-#: the rules ``AttributionSettings.rule`` names
-RULES = ("gausslegendre", "nested")
+#: the rules ``AttributionSettings.rule`` names (``fitted``: :mod:`avo_xai.attribution.placement`)
+RULES = ("gausslegendre", "nested", "fitted")
 
 
 @dataclass(frozen=True)
@@ -82,17 +82,23 @@ class NestedMidpoint:
 
 
 def rule_for(name: str):
-    """The rule object behind a name of :data:`RULES` (None: captum's Gauss-Legendre)."""
+    """The rule object behind a name of :data:`RULES` (None: captum's Gauss-Legendre; the fitted
+    placement is the model's, :meth:`SequenceExplainer.rule_identity
+    <avo_xai.attribution.engine.SequenceExplainer.rule_identity>` names it)."""
     if name == "gausslegendre":
         return None
     if name == "nested":
         return NestedMidpoint()
+    if name == "fitted":
+        raise ValueError("the fitted placement belongs to a model: the engine fits or loads it")
     raise ValueError(f"unknown quadrature rule {name!r}; rules: {', '.join(RULES)}")
 
 
 def rule_identity(name: str) -> str | None:
     """What a cache key records of a rule: its name and points (None: the default rule, whose
-    keys predate the choice)."""
+    keys predate the choice; for ``fitted`` the engine adds the placement's digest)."""
+    if name == "fitted":
+        return "fitted-placement"
     rule = rule_for(name)
     return None if rule is None else rule.name
 

@@ -26,8 +26,9 @@ def tolerance_sentence(comp, settings) -> str:
     of the maps (times --tolerance-safety) within it, or where --max-steps stopped the refinement
     first. The estimate is called one: it is not a bound."""
     tol, safety = settings.tolerance, getattr(settings, "tolerance_safety", 1.0)
-    nested = settings.resolved_rule == "nested"
-    rule = "nested midpoint rule" if nested else "Gauss-Legendre, steps doubled"
+    nested = settings.resolved_rule in ("nested", "fitted")  # both estimate from their own points
+    rule = {"nested": "nested midpoint rule", "fitted": "the model's fitted placement"}.get(
+        settings.resolved_rule, "Gauss-Legendre, steps doubled")
     q = comp["quadrature_error"]
     met = safety * q <= tol  # an error that was not estimated (NaN) is not within it
     if not nested:  # Gauss-Legendre's doubling also waits for completeness

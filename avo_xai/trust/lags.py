@@ -8,7 +8,9 @@ pairs and the state baseline of the memory check (``TrustSettings.memory_state_b
 or the model's ``initial_state``), splits F(x) - F(all baselines) into lag 0 (the current pair),
 lags 1..K (the pair (t-k-1, t-k)) and lag -1 (the older state); completeness says how exactly. For a
 model whose context is a window (DeepVO-pytorch's) the lags stop at the window's start, whose
-state is the initial one; a model without a state has nothing but lag 0 and is left out.
+state is the initial one; a model without a state has nothing but lag 0 and is left out. A model
+that offers a frozen step (avo-xai's own networks) is integrated on it, as the saliency engine and
+the memory check are (:class:`~avo_xai.attribution.memory.FrozenJointPath`).
 """
 
 from __future__ import annotations
@@ -23,7 +25,9 @@ from captum.attr import IntegratedGradients
 from avo_xai._progress import tqdm
 from avo_xai.attribution.baselines import baseline_images
 from avo_xai.attribution.explained import ExplainedFunction, divisor_at_most, step_bytes, steps_per_batch
+from avo_xai.attribution.memory import FrozenJointPath
 from avo_xai.attribution.memory import state_baseline as state_baseline_of
+from avo_xai.models.capabilities import frozen_step
 from avo_xai.attribution.targets import resolve_target
 from avo_xai.errors import NumericalError
 from avo_xai.models.protocol import state_to
@@ -48,11 +52,12 @@ def lag_window(context_spec, t: int, lags: int) -> int:
 
 
 def attribute_lags(ctx: TrustContext, t: int, lags: int, steps: int, internal_batch: int | None = None,
-                   state_baseline: str | None = None):
+                   state_baseline: str | None = None, frozen: bool = True):
     """The lag attributions of frame t: a dict lag -> attribution sum (lags 0..k and -1), F(x),
     F(baseline), and the per-lag maps (k + 1, 6, H, W) of the pairs, current pair first.
     ``state_baseline``: where the older state's path starts, ``"zero"`` or ``"start"`` (default:
-    the memory check's, ``ctx.trust.memory_state_baseline``); the reference goes to zeros."""
+    the memory check's, ``ctx.trust.memory_state_baseline``); the reference goes to zeros.
+    ``frozen``: on the model's frozen step where it offers one (False: the generic route)."""
     model = ctx.model
     k = lag_window(model.context, t, lags)
     first = t - k  # the last frame of the window's first pair
@@ -75,17 +80,32 @@ def attribute_lags(ctx: TrustContext, t: int, lags: int, steps: int, internal_ba
     kind = state_baseline or getattr(ctx.trust, "memory_state_baseline", "zero")
     base_state = state_baseline_of(model, kind, state, pair, ctx.name)
     base_memory = base_state + tuple(torch.zeros_like(m) for m in memory[len(base_state):])
-    f_x = fn.value(*images, *memory)
-    f_b = fn.value(*baselines, *base_memory)
-    batch = divisor_at_most(steps, steps_per_batch((k + 1) * step_bytes(model, pair, state), device, internal_batch))
-    attrs = IntegratedGradients(fn).attribute(tuple(images + list(memory)), baselines=tuple(baselines + list(base_memory)),
-                                              n_steps=steps, method="gausslegendre", internal_batch_size=batch)
-    attrs = [a.detach().double().cpu() for a in attrs]
+    if frozen and memory and FrozenJointPath.available(model, reference):
+        path = FrozenJointPath(frozen_step(model), target)  # a copy per frame: little beside the frame's IG
+        stems = [path.stem(model, images[2 * i], images[2 * i + 1]) for i in range(k + 1)]
+        base_stems = [path.stem(model, baselines[2 * i], baselines[2 * i + 1]) for i in range(k + 1)]
+        zs, base_zs = [z for _, z in stems], [z for _, z in base_stems]
+        t_star = fn.t_star
+        f_x, f_b = path.value(zs, memory, t_star), path.value(base_zs, base_memory, t_star)
+        batch = steps_per_batch(path.bytes_per_step(tuple(pair.shape[-2:]), k + 1, device), device, internal_batch)
+        pairs, state_attrs = path.attribute([p for p, _ in stems], [b for b, _ in base_stems], zs, base_zs, memory,
+                                            base_memory, t_star, steps, batch)
+        pairs = [p[0] for p in pairs]
+        attrs = pairs + state_attrs
+    else:
+        f_x = fn.value(*images, *memory)
+        f_b = fn.value(*baselines, *base_memory)
+        batch = divisor_at_most(steps, steps_per_batch((k + 1) * step_bytes(model, pair, state), device, internal_batch))
+        attrs = IntegratedGradients(fn).attribute(tuple(images + list(memory)),
+                                                  baselines=tuple(baselines + list(base_memory)),
+                                                  n_steps=steps, method="gausslegendre", internal_batch_size=batch)
+        attrs = [a.detach().double().cpu() for a in attrs]
+        pairs = [torch.cat([attrs[2 * i], attrs[2 * i + 1]], dim=1)[0] for i in range(k + 1)]  # oldest first
+        state_attrs = attrs[2 * (k + 1):]
     if not all(torch.isfinite(a).all() for a in attrs):
         raise NumericalError(f"{ctx.name}: the lag attribution of frame {t} holds NaN; try another baseline or target")
-    pairs = [torch.cat([attrs[2 * i], attrs[2 * i + 1]], dim=1)[0] for i in range(k + 1)]  # oldest first
     sums = {k - i: float(p.sum()) for i, p in enumerate(pairs)}
-    sums[STATE_LAG] = float(sum(a.sum() for a in attrs[2 * (k + 1):])) if memory else 0.0
+    sums[STATE_LAG] = float(sum(a.sum() for a in state_attrs)) if memory else 0.0
     maps = torch.stack(pairs[::-1]).float().numpy()  # lag 0 first
     return sums, f_x, f_b, maps
 

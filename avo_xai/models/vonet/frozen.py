@@ -100,6 +100,19 @@ class FrozenStep(nn.Module):
                                    getattr(self.lstm, f"bias_hh_l{k}"))
         return x
 
+    def lstm_cells(self, f: torch.Tensor, h: torch.Tensor, c: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """One LSTM step from batch-first (B, layers, hidden) state: the top layer's output and
+        the state after the step, batch-first (paths through several steps, as the lag profile's)."""
+        self.check_state(h, f.shape[0])
+        x, hs, cs = f, [], []
+        for k in range(self.layers):
+            x, ck = torch.lstm_cell(x, (h[:, k], c[:, k]), getattr(self.lstm, f"weight_ih_l{k}"),
+                                    getattr(self.lstm, f"weight_hh_l{k}"), getattr(self.lstm, f"bias_ih_l{k}"),
+                                    getattr(self.lstm, f"bias_hh_l{k}"))
+            hs.append(x)
+            cs.append(ck)
+        return x, torch.stack(hs, 1), torch.stack(cs, 1)
+
     def decode(self, out: torch.Tensor) -> torch.Tensor:
         return self.xi_mean + self.xi_std * self.head(out)
 
