@@ -18,7 +18,9 @@ from avo_xai._progress import tqdm
 from avo_xai.data.poses import write_pose_file
 from avo_xai.data.synthetic.sequence import FRAME_RATE, SequenceSpec, SyntheticSequence
 
-GENERATOR_VERSION = "4"
+# bumped whenever the frames or the files beside them change (5: the 16-bit instance masks),
+# so that a cache rendered by older code is rendered again rather than read
+GENERATOR_VERSION = "5"
 PNG = [cv2.IMWRITE_PNG_COMPRESSION, 6]
 _CHUNK = 12  # frames per worker task
 
