@@ -1,26 +1,36 @@
 #!/usr/bin/env bash
 # Train the shipped pair: AVO and DeepVO by one recipe (the same settings but --model), side by
-# side, one thread each. Two fixed rounds from the weights in the repository:
-#   look   : edited pairs (static, static through random views, reversed, black, dropped frames)
-#            and fast windows, so that neither the memory nor the scene layout predicts the motion;
-#   settle : the same edits at a quarter of the learning rate without fast windows, so that the
-#            speed comes back to the real one while the leak stays closed.
-# Both rounds mirror half the windows and add a world with 2.5x the traffic.
+# side, one thread each, in four fixed rounds from the weights in the repository, each round the
+# one that worked in the fine-tunes of docs/training.md, the same for both models:
+#   edits  : edited pairs (static, reversed, black, dropped frames, gray, photometric), so that
+#            the memory cannot predict the motion (round ft3);
+#   dense  : the same with a world of 2.5x the traffic, so that moving objects are common enough
+#            to learn to discount (ft6);
+#   fast   : windows at twice the speed and static pairs all seen through random views, which
+#            closed DeepVO's leak on real frames (ft11a);
+#   settle : the same at half the learning rate without fast windows, so that the speed comes
+#            back to the real one while the leak stays closed (ft12a, ft13b).
+# Every round mirrors half the windows (--flip 0.5: no left-right shortcut).
 # Rerun the script after an interruption: a finished round is skipped, an interrupted one resumes.
+# (The first recipe, two rounds with every edit at once, is the script at commit 445d888.)
 #   usage: benchmarks/train_shipped.sh [OUT_DIR]      (default runs/shipped; logs beside)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT=${1:-runs/shipped}
 AVO_XAI=${AVO_XAI:-.venv/bin/avo-xai}
+PYTHON=${PYTHON:-.venv/bin/python}
 WEIGHTS=benchmarks/weights  # the first shipped pair (v1), trained from scratch: docs/training.md
 mkdir -p "$OUT"
 
-COMMON=(--config small --extra-seeds 2027,2028,2029x2.5 --min-len 1 --max-len 8 --batch-size 24
-        --patience 12 --flip 0.5 --ema 0.995 --loss-weighting learned --weight-warmup 0
-        --static-pairs 0.2 --static-views 0.8 --reversed-pairs 0.08 --black-pairs 0.04
-        --drop-frames 0.1 --gray 0.3 --photometric 0.5 --lr-decay --threads 1)
-LOOK=(--epochs 12 --lr 2e-4 --skip 0.25 --seed 40)
-SETTLE=(--epochs 6 --lr 5e-5 --seed 41 --eval-seqs 03,04,05,06,07,10)
+COMMON=(--config small --min-len 1 --max-len 8 --batch-size 24 --patience 12 --flip 0.5
+        --ema 0.995 --loss-weighting learned --weight-warmup 0 --reversed-pairs 0.08
+        --black-pairs 0.04 --drop-frames 0.1 --gray 0.3 --photometric 0.5 --lr-decay --threads 1)
+EDITS=(--epochs 12 --lr 2e-4 --seed 40 --extra-seeds 2027,2028 --static-pairs 0.15)
+DENSE=(--epochs 8 --lr 1.5e-4 --seed 41 --extra-seeds 2027,2028,2029x2.5 --static-pairs 0.15)
+FAST=(--epochs 7 --lr 1e-4 --seed 42 --extra-seeds 2027,2028,2029x2.5 --static-pairs 0.3
+      --static-views 1 --skip 0.25)
+SETTLE=(--epochs 7 --lr 5e-5 --seed 43 --extra-seeds 2027,2028,2029x2.5 --static-pairs 0.3
+        --static-views 1 --eval-seqs 03,04,05,06,07,10)
 
 # one round of one model: skipped when finished (its history is written at the end), resumed when
 # its training state is there, started otherwise
@@ -37,11 +47,27 @@ round() {
 
 pipeline() {
     local model=$1
-    round "$model" look "$WEIGHTS/$model-small-v1.pt" "${LOOK[@]}"
-    round "$model" settle "$OUT/$model-look.pt" "${SETTLE[@]}"
+    round "$model" edits "$WEIGHTS/$model-small-v1.pt" "${EDITS[@]}"
+    round "$model" dense "$OUT/$model-edits.pt" "${DENSE[@]}"
+    round "$model" fast "$OUT/$model-dense.pt" "${FAST[@]}"
+    round "$model" settle "$OUT/$model-fast.pt" "${SETTLE[@]}"
+}
+
+# render the four training worlds first, two at a time: the trainers would otherwise wait on one
+# another's render of the same world
+render() {  # numpy in one thread a process: two processes share the two cores
+    OMP_NUM_THREADS=1 \
+    "$PYTHON" -c "import sys; from avo_xai.data.builtin import ensure_builtin
+for w in sys.argv[1:]:
+    seed, _, k = w.partition('x'); ensure_builtin(['00','01','02','08','09'], progress=False,
+        **({'seed': int(seed), 'traffic': float(k or 1)} if seed != 'builtin' else {}))" "$@"
 }
 
 start=$(date +%s)
+render builtin 2027 >>"$OUT/render.log" 2>&1 & r1=$!
+render 2028 2029x2.5 >>"$OUT/render.log" 2>&1 & r2=$!
+wait "$r1"; wait "$r2"
+echo "$(date -Is) worlds rendered: $(( ($(date +%s) - start) / 60 )) min"
 pipeline avo >>"$OUT/avo.log" 2>&1 & avo_pid=$!
 pipeline deepvo >>"$OUT/deepvo.log" 2>&1 & deepvo_pid=$!
 status=0
