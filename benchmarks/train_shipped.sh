@@ -12,6 +12,8 @@
 #            back to the real one while the leak stays closed (ft12a, ft13b).
 # Every round mirrors half the windows (--flip 0.5: no left-right shortcut).
 # Rerun the script after an interruption: a finished round is skipped, an interrupted one resumes.
+# A round finished on another machine and committed under benchmarks/weights/rounds/ (checkpoint
+# and history, as the round wrote them) is taken from there, so that the recipe can span sessions.
 # (The first recipe, two rounds with every edit at once, is the script at commit 445d888.)
 #   usage: benchmarks/train_shipped.sh [OUT_DIR]      (default runs/shipped; logs beside)
 set -euo pipefail
@@ -20,6 +22,7 @@ OUT=${1:-runs/shipped}
 AVO_XAI=${AVO_XAI:-.venv/bin/avo-xai}
 PYTHON=${PYTHON:-.venv/bin/python}
 WEIGHTS=benchmarks/weights  # the first shipped pair (v1), trained from scratch: docs/training.md
+ROUNDS=${ROUNDS:-$WEIGHTS/rounds}  # finished rounds kept in the repository
 mkdir -p "$OUT"
 
 COMMON=(--config small --min-len 1 --max-len 8 --batch-size 24 --patience 12 --flip 0.5
@@ -36,7 +39,11 @@ SETTLE=(--epochs 7 --lr 5e-5 --seed 43 --extra-seeds 2027,2028,2029x2.5 --static
 # its training state is there, started otherwise
 round() {
     local model=$1 name=$2 init=$3; shift 3
-    local out="$OUT/$model-$name.pt"
+    local out="$OUT/$model-$name.pt" kept="$ROUNDS/$model-$name.pt"
+    if [[ ! -f "$out.history.json" && -f "$kept.history.json" ]]; then
+        cp "$kept" "$out" && cp "$kept.history.json" "$out.history.json"
+        echo "$(date -Is) $model $name: taken from $kept"
+    fi
     if [[ -f "$out.history.json" ]]; then  # written once, when the round ends
         echo "$(date -Is) $model $name: done already ($out)"; return 0
     fi
