@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
+import multiprocessing
 import os
 from collections.abc import Iterable, Iterator
 from pathlib import Path
@@ -89,6 +90,11 @@ def ensure_builtin(sequences: Iterable[str] | None = None, progress: bool = True
     root = builtin_dir(seed, traffic)
     missing = [s for s in wanted if not _complete(root, s)]
     if missing:
+        if getattr(multiprocessing.current_process(), "_inheriting", False):
+            # a render worker importing a script that renders at import: it would wait forever on
+            # the lock its parent holds
+            raise DataError("the built-in data is being rendered from a worker process that is importing "
+                            "the main script; put the script's work under `if __name__ == \"__main__\":`")
         with _locked(root):
             for spec in missing:
                 if not _complete(root, spec):
