@@ -569,3 +569,19 @@ def sha256_of(path: str | os.PathLike) -> str:
         for block in iter(lambda: fh.read(1 << 20), b""):
             h.update(block)
     return h.hexdigest()
+
+
+@contextlib.contextmanager
+def exclusive_lock(fh) -> Iterator[None]:
+    """Hold an advisory exclusive lock on the open file ``fh`` (one process at a time; others
+    wait). Where the platform has no ``fcntl`` nothing is locked: callers must tolerate repeats."""
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - no advisory locks on this platform
+        yield
+        return
+    fcntl.flock(fh, fcntl.LOCK_EX)
+    try:
+        yield
+    finally:
+        fcntl.flock(fh, fcntl.LOCK_UN)

@@ -14,26 +14,12 @@ from avo_xai.data.kitti import KittiOdometry
 from avo_xai.inference.frames import FrameStack
 from avo_xai.models.protocol import ModelCard, as_vo_model
 from avo_xai.models.registry import load_model
+from _pair_models import CountingPairModel
 
 
-class Softplus(torch.nn.Module):
-    """A stateless model of the generic path: tz from a softplus of a linear map of the pair."""
-
-    input_size = (24, 72)
-    context = "none"
-
-    def __init__(self) -> None:
-        super().__init__()
-        torch.manual_seed(0)
-        self.w = torch.nn.Parameter(torch.randn(6, 24, 72) * 0.05)
-        self.passes = []  # rows of each forward with gradients flowing
-
-    def step(self, pair, state):
-        if torch.is_grad_enabled() and pair.requires_grad:
-            self.passes.append(len(pair))
-        tz = torch.nn.functional.softplus((pair * self.w).sum(dim=(1, 2, 3)))
-        z = torch.zeros_like(tz)
-        return torch.stack([z, z, tz, z, z, z], 1), None
+def Softplus() -> CountingPairModel:
+    """tz from a softplus of a linear map of the pair."""
+    return CountingPairModel(torch.nn.functional.softplus)
 
 
 def _stack(kitti_mini, size):

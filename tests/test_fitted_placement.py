@@ -26,6 +26,7 @@ from avo_xai.cli.main import main
 from avo_xai.data.kitti import KittiOdometry
 from avo_xai.inference.frames import FrameStack
 from avo_xai.models.protocol import ModelCard, as_vo_model
+from _pair_models import CountingPairModel
 
 E2 = float(np.exp(-2.0))
 
@@ -116,24 +117,9 @@ def test_the_rule_names_agree():
     assert set(RULE_NAMES) == {"auto", *RULES}
 
 
-class Softplus(torch.nn.Module):
-    """A stateless model of the generic path, counting the rows of every forward with gradients."""
-
-    input_size = (24, 72)
-    context = "none"
-
-    def __init__(self) -> None:
-        super().__init__()
-        torch.manual_seed(0)
-        self.w = torch.nn.Parameter(torch.randn(6, 24, 72) * 0.05)
-        self.passes: list[int] = []
-
-    def step(self, pair, state):
-        if torch.is_grad_enabled() and pair.requires_grad:
-            self.passes.append(len(pair))
-        tz = torch.nn.functional.relu((pair * self.w).sum(dim=(1, 2, 3)) - 0.2) + 0.1 * (pair * self.w).sum(dim=(1, 2, 3))
-        z = torch.zeros_like(tz)
-        return torch.stack([z, z, tz, z, z, z], 1), None
+def Softplus() -> CountingPairModel:
+    """A kinked integrand: relu(s - 0.2) + 0.1 s of a linear map s of the pair."""
+    return CountingPairModel(lambda s: torch.nn.functional.relu(s - 0.2) + 0.1 * s)
 
 
 def test_the_generic_path_counts_the_fit_and_every_refinement(kitti_mini, tmp_path):

@@ -167,6 +167,18 @@ def _resolve_any_baseline(baseline):
     return resolve_baseline(baseline), None
 
 
+
+def _ig_result(name: str, frame: int, attr: torch.Tensor, f_x: float, f_b: float, steps: int, evaluations: int,
+               estimate: float = float("nan")) -> FrameAttribution:
+    """The IG result of one frame from its (6, H, W) attribution; NaN anywhere is an error."""
+    result = FrameAttribution(frame=frame, prev=attr[:3].numpy().astype(np.float32),
+                              cur=attr[3:].numpy().astype(np.float32), f_input=f_x, f_baseline=f_b,
+                              delta=float(attr.double().sum()) - (f_x - f_b), steps=steps,
+                              quadrature_error=estimate, gradient_evaluations=evaluations)
+    if not (np.isfinite(result.prev).all() and np.isfinite(result.cur).all()):
+        raise NumericalError(f"{name}: attribution of frame {frame} holds NaN; try another --baseline or target")
+    return result
+
 class SequenceExplainer:
     """Attributions of one model over frames of one sequence, by one method (IG by default).
 
@@ -452,13 +464,7 @@ class SequenceExplainer:
             evaluations += len(a)
             coarse, attr = attr, self._pull_back(total, rule.level_size(level), prev, cur, bp, bc, z)
             estimate = rule.estimate(attr.double().numpy(), coarse.double().numpy())
-        result = FrameAttribution(frame=frame, prev=attr[:3].numpy().astype(np.float32),
-                                  cur=attr[3:].numpy().astype(np.float32), f_input=f_x, f_baseline=f_b,
-                                  delta=float(attr.double().sum()) - (f_x - f_b), steps=rule.level_size(level),
-                                  quadrature_error=estimate, gradient_evaluations=evaluations)
-        if not (np.isfinite(result.prev).all() and np.isfinite(result.cur).all()):
-            raise NumericalError(f"{self.name}: attribution of frame {frame} holds NaN; try another --baseline or "
-                                 "target")
+        result = _ig_result(self.name, frame, attr, f_x, f_b, rule.level_size(level), evaluations, estimate)
         result.seconds = time.perf_counter() - t0
         return result
 
@@ -532,13 +538,7 @@ class SequenceExplainer:
             cells=None if s.tolerance is not None else max(1, -(-steps // 3)))
         attr = self._pull_back_rows(total, p)[0].detach().cpu()
         evaluations, self._fit_charge = points + self._fit_charge, 0
-        result = FrameAttribution(frame=frame, prev=attr[:3].numpy().astype(np.float32),
-                                  cur=attr[3:].numpy().astype(np.float32), f_input=p["f_x"], f_baseline=p["f_b"],
-                                  delta=float(attr.double().sum()) - (p["f_x"] - p["f_b"]), steps=points,
-                                  quadrature_error=estimate, gradient_evaluations=evaluations)
-        if not (np.isfinite(result.prev).all() and np.isfinite(result.cur).all()):
-            raise NumericalError(f"{self.name}: attribution of frame {frame} holds NaN; try another --baseline or "
-                                 "target")
+        result = _ig_result(self.name, frame, attr, p["f_x"], p["f_b"], points, evaluations, estimate)
         result.seconds = time.perf_counter() - t0
         return result
 
@@ -557,13 +557,7 @@ class SequenceExplainer:
             batch = divisor_at_most(steps, s.internal_batch or self.auto_batch)
             attr = self._integrate(prev, cur, bp, bc, fn, T_star, state, steps, batch, z).detach().cpu()
             evaluations += steps  # one forward+backward of the pair per point, every round counted
-            delta = float(attr.double().sum()) - (f_x - f_b)
-            result = FrameAttribution(frame=frame, prev=attr[:3].numpy().astype(np.float32),
-                                      cur=attr[3:].numpy().astype(np.float32), f_input=f_x,
-                                      f_baseline=f_b, delta=delta, steps=steps, gradient_evaluations=evaluations)
-            if not (np.isfinite(result.prev).all() and np.isfinite(result.cur).all()):
-                raise NumericalError(f"{self.name}: attribution of frame {frame} holds NaN; try another "
-                                     "--baseline or target")
+            result = _ig_result(self.name, frame, attr, f_x, f_b, steps, evaluations)
             if s.tolerance is None:
                 break
             if previous is not None:  # the quadrature error estimate: n against n/2 steps

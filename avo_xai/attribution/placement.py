@@ -48,6 +48,7 @@ from pathlib import Path
 
 import numpy as np
 
+from avo_xai._fs import exclusive_lock
 from avo_xai.attribution.quadrature import NestedMidpoint
 from avo_xai.errors import AvoXaiError
 
@@ -403,22 +404,13 @@ class PlacementStore:
         """One fit at a time per key across processes (parallel shards): the second waits and
         then finds the first one's placement."""
         try:
-            import fcntl
-        except ImportError:  # pragma: no cover - no advisory locks: fits may repeat, results agree
-            yield
-            return
-        try:
             self.root.mkdir(parents=True, exist_ok=True)
             fh = open(self.root / f".{self.file_name(key)}.lock", "w")
-        except OSError:
+        except OSError:  # an unwritable cache: fits may repeat, their results agree
             yield
             return
-        with fh:
-            fcntl.flock(fh, fcntl.LOCK_EX)
-            try:
-                yield
-            finally:
-                fcntl.flock(fh, fcntl.LOCK_UN)
+        with fh, exclusive_lock(fh):
+            yield
 
 
 __all__ = ["BINS", "FIT_FRAMES", "FLOOR", "MARGIN", "FittedPlacement", "FrameProfile", "PlacementStore",

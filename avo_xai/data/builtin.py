@@ -9,7 +9,6 @@ needs sequence 07 renders 07 only.
 from __future__ import annotations
 
 import contextlib
-import fcntl
 import multiprocessing
 import os
 from collections.abc import Iterable, Iterator
@@ -17,6 +16,7 @@ from pathlib import Path
 
 import platformdirs
 
+from avo_xai._fs import exclusive_lock
 from avo_xai.data.synthetic import SequenceSpec, read_summary, write_sequence
 from avo_xai.data.synthetic.writer import GENERATOR_VERSION, SequenceSummary
 from avo_xai.errors import DataError
@@ -75,12 +75,8 @@ def _locked(root: Path) -> Iterator[None]:
     except OSError as err:
         raise DataError(f"cannot render the built-in data into {root} ({err.strerror or type(err).__name__}: "
                         f"{err.filename or root}); set ${CACHE_ENV} to a writable folder") from None
-    with fh:
-        fcntl.flock(fh, fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(fh, fcntl.LOCK_UN)
+    with fh, exclusive_lock(fh):
+        yield
 
 
 def ensure_builtin(sequences: Iterable[str] | None = None, progress: bool = True,
