@@ -15,7 +15,6 @@ At the class level each class's mass is set beside the effect of removing the wh
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import cv2
@@ -25,6 +24,7 @@ import pandas as pd
 from avo_xai._progress import tqdm
 from avo_xai.data.frames import resize_rgb
 from avo_xai.data.objects import InpaintedObjects, RenderedObjects, VisibleObject
+from avo_xai.analyses.effects import EFFECT_COLUMNS, NO_PIXEL_FLAG, effect_rows
 from avo_xai.errors import AvoXaiError
 from avo_xai.stats.agreement import OBJECT_COLUMNS, agreement_scores, class_timeline, object_masses
 
@@ -32,7 +32,7 @@ from avo_xai.stats.agreement import OBJECT_COLUMNS, agreement_scores, class_time
 EACH_OBJECT_EDIT = "remove-each-object"
 __all__ = ["EACH_OBJECT_EDIT", "InpaintedObjects", "ObjectRun", "RenderedObjects", "VisibleObject",
            "object_figures", "object_sections", "object_viewer_rows", "run_object_effects",
-           "write_object_counterfactual"]
+           "object_panel", "per_frame_effects", "write_object_tables"]
 
 
 # -- the run ------------------------------------------------------------------------------------------
@@ -80,8 +80,6 @@ def _xi(model, prev, cur, state, reference) -> np.ndarray:
 
 def _motion_rows(name: str, xi_pairs: list, sequence) -> pd.DataFrame:
     """The counterfactual's per-pair columns (estimates, errors, changes) of every object's removal."""
-    from avo_xai.analyses.counterfactual import effect_rows
-
     if not xi_pairs:
         return pd.DataFrame()
     frames = [t for t, *_ in xi_pairs]
@@ -301,8 +299,6 @@ def object_sections(folder, exact: bool) -> list:
 def per_frame_effects(effects: pd.DataFrame) -> pd.DataFrame:
     """One row per model and frame, the mean over the frame's objects: what removing one object
     of the pair does on average (the counterfactual summary's rows are frames)."""
-    from avo_xai.analyses.counterfactual import EFFECT_COLUMNS, NO_PIXEL_FLAG
-
     if not len(effects):
         return effects
     numeric = [c for c in EFFECT_COLUMNS if c in effects]
@@ -313,7 +309,7 @@ def per_frame_effects(effects: pd.DataFrame) -> pd.DataFrame:
     return out
 
 
-def _panel(sequence, t: int, objects: list[VisibleObject], maps: dict) -> np.ndarray:
+def object_panel(sequence, t: int, objects: list[VisibleObject], maps: dict) -> np.ndarray:
     """Frame t with each object boxed and numbered, and each model's map of the first method."""
     from avo_xai.viz.overlay import red_overlay, side_by_side
 
@@ -330,47 +326,6 @@ def _panel(sequence, t: int, objects: list[VisibleObject], maps: dict) -> np.nda
         clip = float(np.percentile(saliency, 99.0)) or 1.0
         tiles.append((f"{model}, {method} (frame t)", red_overlay(sequence.load_rgb(t), saliency, clip)))
     return side_by_side(tiles)
-
-
-def write_object_counterfactual(run: ObjectRun, out, source, sequence, frames: range, checkpoints: dict,
-                                settings=None, seed: int = 0, data_label: str = "") -> Path:
-    """The counterfactual result folder of ``remove-each-object``: effects.csv (one row per model,
-    frame and object), effect_summary.csv over frames, the scores and tables of
-    :func:`write_object_tables`, a panel a frame for the viewer, the manifest and report.html."""
-    from avo_xai.analyses.counterfactual import KIND, effect_differences, effect_summary
-    from avo_xai.viz.overlay import write_png
-
-    per_frame = per_frame_effects(run.effects)
-    params = {"seq": sequence.seq, "frames": f"{frames.start}:{frames.stop}", "edit": EACH_OBJECT_EDIT,
-              "edits": [EACH_OBJECT_EDIT], "context": "original", "camera": sequence.camera, "seed": seed,
-              "maps": bool(len(run.objects)), "methods": sorted(set(run.objects.method)) if len(run.objects) else [],
-              "max_objects": run.max_objects, **(settings.to_dict() if settings is not None else {})}
-    from avo_xai.report.writer import ResultWriter
-
-    with ResultWriter(KIND, out, params, checkpoints=checkpoints,
-                      subtitle=f"{', '.join(checkpoints)} on {data_label or source.label}",
-                      data={"source": source.label, "root": str(source.root),
-                            "native_size": list(sequence.image_size)}) as w:
-        w.table("effects.csv", run.effects)
-        w.table("effect_summary.csv", effect_summary(per_frame, seed=seed) if len(per_frame) else
-                pd.DataFrame(columns=["edit", "model", "statistic", "estimate", "ci_low", "ci_high"]))
-        diffs = effect_differences(per_frame, seed=seed) if len(per_frame) else pd.DataFrame()
-        if len(diffs):
-            w.table("effect_differences.csv", diffs)
-        write_object_tables(w, run)
-        first = {}
-        for (model, method), result in run.maps.items():
-            first.setdefault(model, (method, result))
-        for t in tqdm(frames, desc="panels", unit="frame", leave=False):
-            shown = {(m, meth): res.frame(t) for m, (meth, res) in first.items()}
-            write_png(w.path(f"panels/{t:06d}.png"), _panel(sequence, t, run.visible.get(t, []), shown))
-        w.json("frames.json", {"frames": list(frames), "models": list(checkpoints), "default_map": "pair",
-                               "maps": {"pair": "panels/{frame:06d}.png"}})
-        w.extra(models=list(checkpoints), interventions=[{"name": EACH_OBJECT_EDIT, "method": run.method,
-                                                          "exact": bool(run.exact)}],
-                frames_without_objects=run.frames_without_objects,
-                timings={n: round(v, 2) for n, v in run.seconds.items()})
-    return Path(out)
 
 
 def object_viewer_rows(folder) -> tuple[list[str], dict[str, list[list[str]]]]:

@@ -133,8 +133,8 @@ def _each_object(sequence, frames, source, segmentation, models, dev, target, ba
                  methods, max_objects, no_cache, seed, out) -> None:
     """``--edit remove-each-object``: every object of every pair removed alone, and with
     ``--agreement`` each method's mass on it against its effect."""
-    from avo_xai.analyses.object_effects import InpaintedObjects, RenderedObjects, run_object_effects, \
-        write_object_counterfactual
+    from avo_xai.analyses.counterfactual import write_object_counterfactual
+    from avo_xai.analyses.object_effects import InpaintedObjects, RenderedObjects, run_object_effects
     from avo_xai.attribution.cache import AttributionCache
     from avo_xai.cli._analysis import load_models
     from avo_xai.cli._options import ig_settings
