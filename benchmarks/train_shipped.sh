@@ -15,7 +15,7 @@
 #            back to the real one while the leak stays closed (ft12a, ft13b).
 # Every round mirrors half the windows (--flip 0.5: no left-right shortcut).
 # Rerun the script after an interruption: a finished round is skipped, an interrupted one resumes.
-# A round finished on another machine and committed under benchmarks/weights/rounds/ (checkpoint
+# A round finished on another machine and committed under $ROUNDS (checkpoint
 # and history, as the round wrote them) is taken from there, so that the recipe can span sessions.
 # (The first recipe, two rounds with every edit at once, is the script at commit 445d888; the
 # second, the last four rounds without pre, at commit b63b05a, its rounds in $WEIGHTS/rounds/.)
